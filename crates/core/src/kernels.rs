@@ -1,0 +1,131 @@
+//! Small hot kernels with runtime CPU-feature dispatch.
+//!
+//! Each kernel has one portable implementation written so that LLVM vectorises it; on x86-64 the
+//! same code is also compiled with AVX2 + FMA enabled and chosen at run time when the CPU has
+//! them. Both variants compute the same operations in the same order (no `mul_add`), so they give
+//! bit-identical results.
+
+use rustfft::num_complex::Complex32;
+
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// Define a kernel once, with a portable version and an AVX2 version dispatched at run time.
+macro_rules! dispatched {
+    ($(#[$m:meta])* pub fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        pub fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) { imp($($arg),*) }
+                if has_avx2_fma() {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            imp($($arg),*)
+        }
+    };
+}
+
+dispatched! {
+    /// `y += a * x` (lengths must match; extra elements of the longer slice are ignored).
+    pub fn axpy(a: f32, x: &[f32], y: &mut [f32]) {
+        for (yi, xi) in y.iter_mut().zip(x) {
+            *yi += a * *xi;
+        }
+    }
+}
+
+const FRAC_2_PI: f32 = std::f32::consts::FRAC_2_PI;
+// pi/2 split in three parts for Cody-Waite range reduction (cephes).
+const DP1: f32 = 1.570_312_5;
+const DP2: f32 = 4.837_513e-4;
+const DP3: f32 = 7.549_79e-8;
+
+/// sin and cos of `x` (radians), accurate to a few ulp for |x| < ~8000. Branch-free so that it
+/// vectorises inside loops.
+#[inline(always)]
+pub fn sincos(x: f32) -> (f32, f32) {
+    let n = (x * FRAC_2_PI).round_ties_even();
+    let r = ((x - n * DP1) - n * DP2) - n * DP3;
+    let z = r * r;
+    let s = r + r * z * (-1.666_665_5e-1 + z * (8.332_161e-3 + z * -1.951_529_6e-4));
+    let c = 1.0 - 0.5 * z + z * z * (4.166_664_6e-2 + z * (-1.388_731_6e-3 + z * 2.443_315_7e-5));
+    let q = n as i32;
+    let (ss, cc) = if q & 1 != 0 { (c, s) } else { (s, c) };
+    let sin = if q & 2 != 0 { -ss } else { ss };
+    let cos = if (q.wrapping_add(1)) & 2 != 0 {
+        -cc
+    } else {
+        cc
+    };
+    (sin, cos)
+}
+
+dispatched! {
+    /// `out[i] = amp[i] * exp(i * (phase[i] + tw[i] + tw0))` for one grid row.
+    pub fn cis_row(phase: &[f32], tw: &[f32], tw0: f32, amp: &[f32], out: &mut [Complex32]) {
+        let n = out.len().min(phase.len()).min(tw.len()).min(amp.len());
+        for i in 0..n {
+            let (s, c) = sincos(phase[i] + tw[i] + tw0);
+            out[i] = Complex32::new(amp[i] * c, amp[i] * s);
+        }
+    }
+}
+
+dispatched! {
+    /// `out[i] = |x[i]|^2 * scale`.
+    pub fn abs2_scaled(x: &[Complex32], scale: f32, out: &mut [f32]) {
+        for (o, v) in out.iter_mut().zip(x) {
+            *o = (v.re * v.re + v.im * v.im) * scale;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sincos_matches_std() {
+        let mut worst = 0f64;
+        let mut x = -300.0f64;
+        while x < 300.0 {
+            let (s, c) = sincos(x as f32);
+            let xf = x as f32 as f64;
+            worst = worst
+                .max((s as f64 - xf.sin()).abs())
+                .max((c as f64 - xf.cos()).abs());
+            x += 0.0137;
+        }
+        assert!(worst < 2e-6, "worst abs error {worst}");
+    }
+
+    #[test]
+    fn cis_row_dispatch_equals_portable() {
+        let n = 77;
+        let ph: Vec<f32> = (0..n).map(|i| (i as f32 * 0.731).sin() * 40.0).collect();
+        let tw: Vec<f32> = (0..n).map(|i| i as f32 * 0.1).collect();
+        let amp: Vec<f32> = (0..n).map(|i| (i % 3) as f32).collect();
+        let mut a = vec![Complex32::default(); n];
+        cis_row(&ph, &tw, 0.25, &amp, &mut a);
+        for i in 0..n {
+            let (s, c) = sincos(ph[i] + tw[i] + 0.25);
+            assert_eq!(a[i], Complex32::new(amp[i] * c, amp[i] * s));
+        }
+    }
+
+    #[test]
+    fn axpy_adds() {
+        let x = [1.0f32, 2.0, 3.0];
+        let mut y = [1.0f32; 3];
+        axpy(2.0, &x, &mut y);
+        assert_eq!(y, [3.0, 5.0, 7.0]);
+    }
+}

@@ -1,0 +1,27 @@
+//! nlwfs-core: the pure-Rust core of nlwfs.
+//!
+//! Data flows one way: [`config`] -> [`simulator`] (deformable mirror + g-ODWFS + photon noise)
+//! -> measurements -> reconstructors -> DM commands.
+//!
+//! Conventions used everywhere:
+//! - Phases are radians at the sensing wavelength; lengths are metres; times are seconds.
+//! - 2D arrays are row-major, indexed `[row = y][col = x]`.
+//! - Grid pixel centres follow hcipy: `x_i = -L/2 + (i + 0.5) L / N`.
+
+pub mod config;
+pub mod dm;
+pub mod error;
+pub mod grid;
+pub mod kernels;
+pub mod noise;
+pub mod odwfs;
+pub mod simulator;
+
+#[cfg(feature = "wip-atmosphere")]
+pub mod atmosphere;
+#[cfg(feature = "wip-mvm")]
+pub mod mvm;
+
+pub use config::SimConfig;
+pub use error::{Error, Result};
+pub use simulator::{Simulator, Workspace};

@@ -1,0 +1,615 @@
+//! The generalised Optical Differentiation Wavefront Sensor (g-ODWFS), Haffert 2016, as used in
+//! Landman & Haffert 2020 (sections 1 and 3.1).
+//!
+//! Optics: the pupil field `E0 = A exp(i phi)` (n x n samples across D) is propagated to a focal
+//! plane sampled at `q` pixels per lambda/D over the filter square `|u|, |v| < hw lambda/D`
+//! (`M = 2 hw q` pixels across). The light is split in an x and a y beam; the x beam meets the
+//! two amplitude filters (normalised focal coordinate `x = u / hw`, filter zero outside the square)
+//!
+//! `T+(x) = sin[pi/4 ((1 + x)(1 - beta) + 2 beta H(x))] / sqrt(2)`,
+//! `T-(x) = cos[pi/4 ((1 + x)(1 - beta) + 2 beta H(x))] / sqrt(2)`, `H(0) = 1/2`,
+//!
+//! (the factor 2 on beta makes beta = 1 a knife edge, as in Haffert 2016 and hcipy; the paper's
+//! printed formula lacks it), the y beam the same filters in `y = v / hw`. `T+^2 + T-^2 = 1/2` per
+//! direction, so the four pupils share all the light. Each of the four filtered fields is
+//! propagated back to its own pupil image of `n_out x n_out` samples across D (no light leaks
+//! between pupils). Pupil images are given as the fraction of the input light per pixel.
+//!
+//! Orientation: the focal-to-pupil step is the inverse Fourier transform, so pupil images are
+//! upright: output pixel (row, col) sees the same pupil position as input pixel (row, col) of the
+//! same coordinates. hcipy's `FraunhoferPropagator` used forward twice gives images rotated by 180
+//! degrees; rotate them to compare. A positive x-slope of the phase gives a positive x
+//! measurement.
+//!
+//! Algorithm (exact discrete Fourier transforms, no approximation): the pupil-to-focal step is a
+//! zero-padded FFT of length `P = q n` pruned to the `M` focal samples, with the half-pixel grid
+//! offsets folded into twiddle factors; the focal-to-pupil step exploits that the output sampling
+//! `D / n_out` makes the kernel periodic in the focal index with period `Q = q n_out`, so the `M`
+//! focal samples are folded modulo `Q` and transformed by an FFT of length `Q`. The x filters are
+//! a function of u times a box in v, so the transform along v is shared by x+ and x- (likewise for
+//! y). All buffers live in an [`OdwfsWorkspace`] allocated once.
+
+use crate::config::SimConfig;
+use crate::error::{Error, Result};
+use crate::kernels;
+use rustfft::num_complex::Complex32;
+use rustfft::{Fft, FftPlanner};
+use std::f64::consts::{PI, TAU};
+use std::sync::Arc;
+
+/// The g-ODWFS forward model for one configuration (immutable; share it between threads).
+pub struct Odwfs {
+    n: usize,
+    p: usize,
+    m: usize,
+    n_out: usize,
+    q_out: usize,
+    amp: Vec<f32>,
+    active_rows: Vec<usize>,
+    tw: Vec<f32>,
+    w: Vec<Complex32>,
+    t_plus: Vec<f32>,
+    t_minus: Vec<f32>,
+    fft_p: Arc<dyn Fft<f32>>,
+    ifft_q: Arc<dyn Fft<f32>>,
+    scratch_len: usize,
+    /// |E_raw|^2 -> fraction of input light per output pixel.
+    scale_out: f32,
+    /// |F_raw|^2 -> fraction of input light per focal pixel.
+    scale_focal: f32,
+}
+
+impl std::fmt::Debug for Odwfs {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Odwfs")
+            .field("n", &self.n)
+            .field("p", &self.p)
+            .field("m", &self.m)
+            .field("n_out", &self.n_out)
+            .field("q_out", &self.q_out)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Per-thread buffers of the sensor model.
+#[derive(Debug, Clone)]
+pub struct OdwfsWorkspace {
+    rows: Vec<Complex32>,
+    t: Vec<Complex32>,
+    ft: Vec<Complex32>,
+    f: Vec<Complex32>,
+    fold: Vec<Complex32>,
+    g: Vec<Complex32>,
+    fold2: Vec<Complex32>,
+    scratch: Vec<Complex32>,
+}
+
+/// The g-ODWFS amplitude filters `(T+, T-)` at normalised focal coordinate `x` in [-1, 1].
+pub fn filter_amplitudes(x: f64, beta: f64) -> (f64, f64) {
+    if x.abs() >= 1.0 {
+        return (0.0, 0.0);
+    }
+    let h = if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        0.0
+    } else {
+        0.5
+    };
+    let arg = PI / 4.0 * ((1.0 + x) * (1.0 - beta) + 2.0 * beta * h);
+    (arg.sin() / 2f64.sqrt(), arg.cos() / 2f64.sqrt())
+}
+
+/// Focal-plane sample coordinates in lambda/D: `(j - (M - 1)/2) / q`.
+pub fn focal_coords_lod(m: usize, q: f64) -> Vec<f64> {
+    (0..m)
+        .map(|j| (j as f64 - (m as f64 - 1.0) / 2.0) / q)
+        .collect()
+}
+
+impl Odwfs {
+    /// Build the sensor of `cfg` with the aperture amplitude `amp` (`n * n`, 1 inside, 0 outside
+    /// for the unobstructed pupil).
+    pub fn new(cfg: &SimConfig, amp: Vec<f32>) -> Result<Self> {
+        cfg.validate()?;
+        let n = cfg.pupil_pixels;
+        if amp.len() != n * n {
+            return Err(Error::shape("aperture", n * n, amp.len()));
+        }
+        let q = cfg.focal_sampling;
+        let p = (q * n as f64).round() as usize;
+        let m = cfg.focal_pixels()?;
+        let n_out = cfg.output_pixels;
+        let q_out = (q * n_out as f64).round() as usize;
+        if m > p || n_out > q_out {
+            return Err(Error::config(
+                "focal_sampling",
+                "inconsistent focal sampling",
+            ));
+        }
+        let npix: f64 = amp.iter().map(|&a| (a as f64) * (a as f64)).sum();
+        if npix <= 0.0 {
+            return Err(Error::config("diameter_m", "the aperture holds no pixel"));
+        }
+        let active_rows = (0..n)
+            .filter(|&y| amp[y * n..(y + 1) * n].iter().any(|&a| a != 0.0))
+            .collect();
+        // Stage-1 pre-twiddle exp(+2 pi i k c_M / P), c_M = (M - 1)/2, reduced exactly.
+        let tw = (0..n)
+            .map(|k| {
+                let num = ((k * (m - 1)) % (2 * p)) as f64;
+                let mut ph = TAU * num / (2 * p) as f64;
+                if ph > PI {
+                    ph -= TAU;
+                }
+                ph as f32
+            })
+            .collect();
+        // Stage-1 post-twiddle exp(+2 pi i c_N j / P) times stage-2 pre-twiddle
+        // exp(-2 pi i j c_out / Q); constant phases drop out of the intensities.
+        let c_n = (n as f64 - 1.0) / 2.0;
+        let c_out = (n_out as f64 - 1.0) / 2.0;
+        let w = (0..m)
+            .map(|j| {
+                let cycles = j as f64 * (c_n / p as f64 - c_out / q_out as f64);
+                let ph = TAU * (cycles - cycles.round());
+                Complex32::new(ph.cos() as f32, ph.sin() as f32)
+            })
+            .collect();
+        let coords = focal_coords_lod(m, q);
+        let hw = cfg.filter_halfwidth_lod;
+        let (t_plus, t_minus): (Vec<f32>, Vec<f32>) = coords
+            .iter()
+            .map(|&u| {
+                let (a, b) = filter_amplitudes(u / hw, cfg.beta);
+                (a as f32, b as f32)
+            })
+            .unzip();
+        let mut planner = FftPlanner::<f32>::new();
+        let fft_p = planner.plan_fft_forward(p);
+        let ifft_q = planner.plan_fft_inverse(q_out);
+        let scratch_len = fft_p
+            .get_inplace_scratch_len()
+            .max(ifft_q.get_inplace_scratch_len());
+        // Units: pupil dA = (D/n)^2, focal du = 1/(q D), output dx' = D/n_out; amplitude
+        // normalised to unit input power: amp^2 = 1 / (npix dA).
+        let d = cfg.diameter_m;
+        let da = (d / n as f64).powi(2);
+        let du2 = (1.0 / (q * d)).powi(2);
+        let dxo2 = (d / n_out as f64).powi(2);
+        let scale_focal = da * du2 / npix; // |sum a e dA|^2 du^2 amp^2
+        let scale_out = scale_focal * du2 * dxo2;
+        Ok(Odwfs {
+            n,
+            p,
+            m,
+            n_out,
+            q_out,
+            amp,
+            active_rows,
+            tw,
+            w,
+            t_plus,
+            t_minus,
+            fft_p,
+            ifft_q,
+            scratch_len,
+            scale_out: scale_out as f32,
+            scale_focal: scale_focal as f32,
+        })
+    }
+
+    /// Input samples across D.
+    pub fn pupil_pixels(&self) -> usize {
+        self.n
+    }
+
+    /// Output samples across D per pupil image.
+    pub fn output_pixels(&self) -> usize {
+        self.n_out
+    }
+
+    /// Focal samples across the filter.
+    pub fn focal_pixels(&self) -> usize {
+        self.m
+    }
+
+    /// Allocate the buffers one thread needs.
+    pub fn workspace(&self) -> OdwfsWorkspace {
+        let z = Complex32::default();
+        OdwfsWorkspace {
+            rows: vec![z; self.active_rows.len() * self.p],
+            t: vec![z; self.m * self.p],
+            ft: vec![z; self.m * self.m],
+            f: vec![z; self.m * self.m],
+            fold: vec![z; self.m * self.q_out],
+            g: vec![z; self.n_out * self.m],
+            fold2: vec![z; self.n_out * self.q_out],
+            scratch: vec![z; self.scratch_len],
+        }
+    }
+
+    fn check_phase(&self, phase: &[f32]) -> Result<()> {
+        if phase.len() != self.n * self.n {
+            return Err(Error::shape(
+                "phase",
+                format!("{} x {}", self.n, self.n),
+                phase.len(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Stage 1: pupil phase (rad, `n * n`) to the focal field on the filter square, left in
+    /// `ws.ft` (`[u][v]`) and `ws.f` (`[v][u]`), with the stage-2 twiddles applied.
+    fn focal(&self, phase: &[f32], ws: &mut OdwfsWorkspace) {
+        let (n, p, m) = (self.n, self.p, self.m);
+        for (ri, &y) in self.active_rows.iter().enumerate() {
+            let row = &mut ws.rows[ri * p..(ri + 1) * p];
+            kernels::cis_row(
+                &phase[y * n..(y + 1) * n],
+                &self.tw,
+                self.tw[y],
+                &self.amp[y * n..(y + 1) * n],
+                &mut row[..n],
+            );
+            row[n..].fill(Complex32::default());
+        }
+        self.fft_p
+            .process_with_scratch(&mut ws.rows, &mut ws.scratch);
+        // Transpose the first M bins of every row into t[u][y]; rows outside the aperture and
+        // the padding y >= n stay zero.
+        for u in 0..m {
+            ws.t[u * p..(u + 1) * p].fill(Complex32::default());
+        }
+        const B: usize = 16;
+        let nr = self.active_rows.len();
+        for r0 in (0..nr).step_by(B) {
+            let r1 = (r0 + B).min(nr);
+            for u0 in (0..m).step_by(B) {
+                let u1 = (u0 + B).min(m);
+                for ri in r0..r1 {
+                    let y = self.active_rows[ri];
+                    let src = &ws.rows[ri * p..];
+                    for u in u0..u1 {
+                        ws.t[u * p + y] = src[u];
+                    }
+                }
+            }
+        }
+        self.fft_p.process_with_scratch(&mut ws.t, &mut ws.scratch);
+        for u in 0..m {
+            let wu = self.w[u];
+            let src = &ws.t[u * p..u * p + m];
+            let dst = &mut ws.ft[u * m..(u + 1) * m];
+            for v in 0..m {
+                dst[v] = src[v] * (self.w[v] * wu);
+            }
+        }
+        for v0 in (0..m).step_by(B) {
+            let v1 = (v0 + B).min(m);
+            for u0 in (0..m).step_by(B) {
+                let u1 = (u0 + B).min(m);
+                for u in u0..u1 {
+                    for v in v0..v1 {
+                        ws.f[v * m + u] = ws.ft[u * m + v];
+                    }
+                }
+            }
+        }
+    }
+
+    /// Fold each length-`m` row of `src` modulo `q_out` into `dst`, optionally weighted.
+    fn fold_rows(
+        m: usize,
+        q: usize,
+        src: &[Complex32],
+        weight: Option<&[f32]>,
+        dst: &mut [Complex32],
+    ) {
+        for (s, d) in src.chunks_exact(m).zip(dst.chunks_exact_mut(q)) {
+            d.fill(Complex32::default());
+            for (c, chunk) in s.chunks(q).enumerate() {
+                let off = c * q;
+                match weight {
+                    Some(wt) => {
+                        for (k, v) in chunk.iter().enumerate() {
+                            d[k] += v * wt[off + k];
+                        }
+                    }
+                    None => {
+                        for (k, v) in chunk.iter().enumerate() {
+                            d[k] += *v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Stage 2 for one direction: `src` holds the focal field with rows along the direction
+    /// *orthogonal* to the filter (rows indexed by the filter coordinate, columns by the other).
+    /// Writes `|E+|^2` and `|E-|^2` (fractions of the light) into `out_p`, `out_m` (`n_out^2`,
+    /// `[row = y][col = x]`); `transpose_out` is true for the y direction.
+    fn direction(
+        &self,
+        src_is_ft: bool,
+        ws: &mut OdwfsWorkspace,
+        out_p: &mut [f32],
+        out_m: &mut [f32],
+    ) {
+        let (m, q, no) = (self.m, self.q_out, self.n_out);
+        {
+            let src = if src_is_ft { &ws.ft } else { &ws.f };
+            Self::fold_rows(m, q, src, None, &mut ws.fold);
+        }
+        self.ifft_q
+            .process_with_scratch(&mut ws.fold, &mut ws.scratch);
+        // g[k][j] = fold[j][k] for the first n_out output samples k.
+        for j in 0..m {
+            let row = &ws.fold[j * q..j * q + no];
+            for (k, v) in row.iter().enumerate() {
+                ws.g[k * m + j] = *v;
+            }
+        }
+        for (filt, out) in [(&self.t_plus, &mut *out_p), (&self.t_minus, &mut *out_m)] {
+            Self::fold_rows(m, q, &ws.g, Some(filt), &mut ws.fold2);
+            self.ifft_q
+                .process_with_scratch(&mut ws.fold2, &mut ws.scratch);
+            for k in 0..no {
+                let row = &ws.fold2[k * q..k * q + no];
+                if src_is_ft {
+                    // x direction: k is the output row (y), the transform index the column.
+                    kernels::abs2_scaled(row, self.scale_out, &mut out[k * no..(k + 1) * no]);
+                } else {
+                    // y direction: k is the output column (x).
+                    for (r, v) in row.iter().enumerate() {
+                        out[r * no + k] = (v.re * v.re + v.im * v.im) * self.scale_out;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The four pupil images (x+, x-, y+, y-), each `n_out x n_out`, as fractions of the input
+    /// light, for the pupil phase `phase` (radians, `n x n`). `out` has length `4 n_out^2`.
+    pub fn pupil_images(
+        &self,
+        phase: &[f32],
+        ws: &mut OdwfsWorkspace,
+        out: &mut [f32],
+    ) -> Result<()> {
+        self.check_phase(phase)?;
+        let no2 = self.n_out * self.n_out;
+        if out.len() != 4 * no2 {
+            return Err(Error::shape("pupil_images", 4 * no2, out.len()));
+        }
+        if phase.iter().any(|v| !v.is_finite()) {
+            return Err(Error::NonFinite("phase"));
+        }
+        self.focal(phase, ws);
+        let (xp, rest) = out.split_at_mut(no2);
+        let (xm, rest) = rest.split_at_mut(no2);
+        let (yp, ym) = rest.split_at_mut(no2);
+        self.direction(true, ws, xp, xm);
+        self.direction(false, ws, yp, ym);
+        Ok(())
+    }
+
+    /// Focal-plane intensity on the filter square (`M x M`, `[v][u]`), as fractions of the
+    /// input light per focal pixel (before the filters and the beam split).
+    pub fn focal_intensity(&self, phase: &[f32], ws: &mut OdwfsWorkspace) -> Result<Vec<f32>> {
+        self.check_phase(phase)?;
+        if phase.iter().any(|v| !v.is_finite()) {
+            return Err(Error::NonFinite("phase"));
+        }
+        self.focal(phase, ws);
+        let mut out = vec![0f32; self.m * self.m];
+        kernels::abs2_scaled(&ws.f, self.scale_focal, &mut out);
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::Grid;
+
+    fn small_cfg() -> SimConfig {
+        SimConfig {
+            pupil_pixels: 32,
+            output_pixels: 16,
+            filter_halfwidth_lod: 8.0,
+            actuators_across: 8,
+            ..SimConfig::default()
+        }
+    }
+
+    fn aperture(cfg: &SimConfig) -> Vec<f32> {
+        Grid::new(cfg.pupil_pixels, cfg.diameter_m)
+            .circular_mask(cfg.diameter_m)
+            .iter()
+            .map(|&b| b as u8 as f32)
+            .collect()
+    }
+
+    /// Direct (slow, f64) matrix Fourier transforms of the same optics.
+    fn direct_images(cfg: &SimConfig, phase: &[f32]) -> Vec<f64> {
+        let n = cfg.pupil_pixels;
+        let d = cfg.diameter_m;
+        let q = cfg.focal_sampling;
+        let m = cfg.focal_pixels().unwrap();
+        let no = cfg.output_pixels;
+        let xs = Grid::new(n, d).coords();
+        let xo = Grid::new(no, d).coords();
+        let amp = aperture(cfg);
+        let npix: f64 = amp.iter().map(|&a| a as f64).sum();
+        let us: Vec<f64> = focal_coords_lod(m, q).iter().map(|u| u / d).collect();
+        let da = (d / n as f64).powi(2);
+        let du = 1.0 / (q * d);
+        let a0 = 1.0 / (npix * da).sqrt();
+        // Focal field F[v][u].
+        let mut f = vec![(0f64, 0f64); m * m];
+        for (iv, v) in us.iter().enumerate() {
+            for (iu, u) in us.iter().enumerate() {
+                let mut acc = (0.0, 0.0);
+                for (iy, y) in xs.iter().enumerate() {
+                    for (ix, x) in xs.iter().enumerate() {
+                        let a = amp[iy * n + ix] as f64;
+                        if a == 0.0 {
+                            continue;
+                        }
+                        let ph = phase[iy * n + ix] as f64 - TAU * (u * x + v * y);
+                        acc.0 += a * ph.cos();
+                        acc.1 += a * ph.sin();
+                    }
+                }
+                f[iv * m + iu] = (acc.0 * da * a0, acc.1 * da * a0);
+            }
+        }
+        let coords = focal_coords_lod(m, q);
+        let mut out = vec![0f64; 4 * no * no];
+        for img in 0..4 {
+            for (iy, y) in xo.iter().enumerate() {
+                for (ix, x) in xo.iter().enumerate() {
+                    let mut acc = (0.0, 0.0);
+                    for iv in 0..m {
+                        for iu in 0..m {
+                            let (tp_u, tm_u) =
+                                filter_amplitudes(coords[iu] / cfg.filter_halfwidth_lod, cfg.beta);
+                            let (tp_v, tm_v) =
+                                filter_amplitudes(coords[iv] / cfg.filter_halfwidth_lod, cfg.beta);
+                            let t = [tp_u, tm_u, tp_v, tm_v][img];
+                            let (re, im) = f[iv * m + iu];
+                            let ph = TAU * (us[iu] * x + us[iv] * y);
+                            let (s, c) = ph.sin_cos();
+                            acc.0 += t * (re * c - im * s);
+                            acc.1 += t * (re * s + im * c);
+                        }
+                    }
+                    let e2 = (acc.0 * acc.0 + acc.1 * acc.1) * du.powi(4);
+                    out[img * no * no + iy * no + ix] = e2 * (d / no as f64).powi(2);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn filters_sum_to_half() {
+        for &beta in &[0.0, 1.0 / 3.0, 1.0] {
+            for i in 0..41 {
+                let x = -0.999 + i as f64 * 0.04995;
+                let (a, b) = filter_amplitudes(x, beta);
+                assert!((a * a + b * b - 0.5).abs() < 1e-12);
+            }
+        }
+        // beta = 1 is a knife edge, beta = 0 a linear ramp of the rotation angle.
+        assert!(filter_amplitudes(-0.5, 1.0).0.abs() < 1e-12);
+        assert!((filter_amplitudes(0.5, 1.0).0 - 0.5f64.sqrt()).abs() < 1e-12);
+        assert!((filter_amplitudes(0.0, 0.0).0 - (PI / 4.0).sin() / 2f64.sqrt()).abs() < 1e-12);
+        assert_eq!(filter_amplitudes(1.0, 0.3), (0.0, 0.0));
+    }
+
+    #[test]
+    fn matches_direct_fourier_transforms() {
+        for &beta in &[0.0, 1.0 / 3.0, 1.0] {
+            let cfg = SimConfig {
+                beta,
+                ..small_cfg()
+            };
+            let n = cfg.pupil_pixels;
+            let phase: Vec<f32> = (0..n * n)
+                .map(|k| {
+                    let (y, x) = ((k / n) as f32, (k % n) as f32);
+                    0.8 * (0.31 * x + 0.17 * y).sin() + 0.5 * (0.07 * x * y / 8.0).cos() + 0.02 * x
+                })
+                .collect();
+            let wfs = Odwfs::new(&cfg, aperture(&cfg)).unwrap();
+            let mut ws = wfs.workspace();
+            let no = cfg.output_pixels;
+            let mut fast = vec![0f32; 4 * no * no];
+            wfs.pupil_images(&phase, &mut ws, &mut fast).unwrap();
+            let slow = direct_images(&cfg, &phase);
+            let peak = slow.iter().cloned().fold(0.0, f64::max);
+            let err = fast
+                .iter()
+                .zip(&slow)
+                .map(|(a, b)| (*a as f64 - b).abs())
+                .fold(0.0, f64::max);
+            assert!(
+                err < 1e-5 * peak,
+                "beta {beta}: max err {err} vs peak {peak}"
+            );
+        }
+    }
+
+    #[test]
+    fn focal_energy_is_conserved_with_full_period() {
+        // M = P: the focal square is one whole period of the pupil sampling, so Parseval holds.
+        let cfg = SimConfig {
+            pupil_pixels: 64,
+            output_pixels: 16,
+            filter_halfwidth_lod: 32.0,
+            actuators_across: 8,
+            ..SimConfig::default()
+        };
+        let wfs = Odwfs::new(&cfg, aperture(&cfg)).unwrap();
+        let mut ws = wfs.workspace();
+        let n = 64;
+        let phase: Vec<f32> = (0..n * n)
+            .map(|k| ((k * 7919) % 1000) as f32 * 0.01)
+            .collect();
+        let fi = wfs.focal_intensity(&phase, &mut ws).unwrap();
+        let total: f64 = fi.iter().map(|&v| v as f64).sum();
+        assert!((total - 1.0).abs() < 1e-5, "focal power {total}");
+    }
+
+    #[test]
+    fn pupil_images_hold_all_the_light() {
+        let cfg = SimConfig::default();
+        let amp = aperture(&cfg);
+        let wfs = Odwfs::new(&cfg, amp).unwrap();
+        let mut ws = wfs.workspace();
+        let phase = vec![0f32; 256 * 256];
+        let fi = wfs.focal_intensity(&phase, &mut ws).unwrap();
+        let focal: f64 = fi.iter().map(|&v| v as f64).sum();
+        // Airy pattern: ~0.3 % of the light falls outside +-50 lambda/D.
+        assert!(focal > 0.995 && focal < 1.0, "focal {focal}");
+        let mut img = vec![0f32; 4 * 64 * 64];
+        wfs.pupil_images(&phase, &mut ws, &mut img).unwrap();
+        let sums: Vec<f64> = img
+            .chunks(64 * 64)
+            .map(|c| c.iter().map(|&v| v as f64).sum())
+            .collect();
+        let total: f64 = sums.iter().sum();
+        // The pupil images are sampled on D x D only: the light diffracted beyond the pupil
+        // rim by the filter edges (a few per cent) is not counted.
+        assert!(
+            total > 0.95 && total < focal,
+            "pupil total {total} vs focal {focal}"
+        );
+        assert!((sums[0] + sums[1] - 0.5 * total).abs() < 1e-3 * total);
+        // Flat wavefront: x+ and x- are mirror images of y+ and y- (transposed).
+        let peak = img.iter().cloned().fold(0f32, f32::max);
+        for r in 0..64 {
+            for c in 0..64 {
+                let a = img[r * 64 + c];
+                let b = img[2 * 4096 + c * 64 + r];
+                assert!((a - b).abs() < 1e-5 * peak, "{a} {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn bad_phase_shape_is_an_error() {
+        let cfg = small_cfg();
+        let wfs = Odwfs::new(&cfg, aperture(&cfg)).unwrap();
+        let mut ws = wfs.workspace();
+        let mut out = vec![0f32; 4 * 16 * 16];
+        assert!(wfs.pupil_images(&[0.0; 10], &mut ws, &mut out).is_err());
+        let mut ph = vec![0f32; 32 * 32];
+        ph[5] = f32::NAN;
+        assert!(wfs.pupil_images(&ph, &mut ws, &mut out).is_err());
+    }
+}
