@@ -209,17 +209,22 @@ impl SimConfig {
         Ok(())
     }
 
-    /// Focal-plane pixels across the filter: `2 hw q` (must be an integer).
+    /// Focal-plane samples across the filter. The focal grid follows hcipy's
+    /// `make_focal_grid(q, num_airy = hw)`: samples at `u = k / q` lambda/D, one on the axis; only
+    /// those strictly inside the filter square `|u| < hw` carry light (hcipy's extra sample at
+    /// `u = -hw` has zero transmission), so `M = 2 K + 1` with `K = ceil(hw q) - 1` (199 for the
+    /// paper's hw = 50, q = 2).
     pub fn focal_pixels(&self) -> Result<usize> {
-        let m = 2.0 * self.filter_halfwidth_lod * self.focal_sampling;
-        let r = m.round();
-        if (m - r).abs() > 1e-9 * m.max(1.0) || r < 2.0 {
+        let hq = self.filter_halfwidth_lod * self.focal_sampling;
+        if !(hq.is_finite() && hq > 1.0) {
             return Err(Error::config(
                 "filter_halfwidth_lod",
-                format!("2 x filter_halfwidth_lod x focal_sampling = {m} must be an integer >= 2"),
+                format!("filter_halfwidth_lod x focal_sampling = {hq} must be > 1"),
             ));
         }
-        Ok(r as usize)
+        // Tolerate rounding: 50.000000001 * 2 is still 100 samples per half-width.
+        let k = ((hq - 1e-9 * hq).ceil() as usize).saturating_sub(1);
+        Ok(2 * k + 1)
     }
 
     /// Actuator pitch (m).
@@ -246,7 +251,7 @@ mod tests {
     fn defaults_validate() {
         let c = SimConfig::default();
         c.validate().unwrap();
-        assert_eq!(c.focal_pixels().unwrap(), 200);
+        assert_eq!(c.focal_pixels().unwrap(), 199);
     }
 
     #[test]

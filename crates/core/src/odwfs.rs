@@ -2,8 +2,10 @@
 //! Landman & Haffert 2020 (sections 1 and 3.1).
 //!
 //! Optics: the pupil field `E0 = A exp(i phi)` (n x n samples across D) is propagated to a focal
-//! plane sampled at `q` pixels per lambda/D over the filter square `|u|, |v| < hw lambda/D`
-//! (`M = 2 hw q` pixels across). The light is split in an x and a y beam; the x beam meets the
+//! plane sampled at `q` pixels per lambda/D over the filter square `|u|, |v| < hw lambda/D`, on
+//! hcipy's focal grid (`make_focal_grid(q, num_airy = hw)`: a sample on the axis, samples at
+//! `u = k / q`; `M = 199` across for the paper's hw = 50, q = 2, see
+//! [`SimConfig::focal_pixels`]). The on-axis sample is where `H(0) = 1/2` matters. The light is split in an x and a y beam; the x beam meets the
 //! two amplitude filters (normalised focal coordinate `x = u / hw`, filter zero outside the square)
 //!
 //! `T+(x) = sin[pi/4 ((1 + x)(1 - beta) + 2 beta H(x))] / sqrt(2)`,
@@ -100,7 +102,7 @@ pub fn filter_amplitudes(x: f64, beta: f64) -> (f64, f64) {
     (arg.sin() / 2f64.sqrt(), arg.cos() / 2f64.sqrt())
 }
 
-/// Focal-plane sample coordinates in lambda/D: `(j - (M - 1)/2) / q`.
+/// Focal-plane sample coordinates in lambda/D: `(j - (M - 1)/2) / q` (M odd: one on the axis).
 pub fn focal_coords_lod(m: usize, q: f64) -> Vec<f64> {
     (0..m)
         .map(|j| (j as f64 - (m as f64 - 1.0) / 2.0) / q)
@@ -545,8 +547,9 @@ mod tests {
     }
 
     #[test]
-    fn focal_energy_is_conserved_with_full_period() {
-        // M = P: the focal square is one whole period of the pupil sampling, so Parseval holds.
+    fn focal_energy_is_conserved() {
+        // hw q = P/2: the focal square is the whole period of the pupil sampling but for its
+        // Nyquist row and column, so Parseval holds up to the (tiny) light there.
         let cfg = SimConfig {
             pupil_pixels: 64,
             output_pixels: 16,
@@ -555,14 +558,18 @@ mod tests {
             ..SimConfig::default()
         };
         let wfs = Odwfs::new(&cfg, aperture(&cfg)).unwrap();
+        assert_eq!(wfs.focal_pixels(), 127);
         let mut ws = wfs.workspace();
         let n = 64;
         let phase: Vec<f32> = (0..n * n)
-            .map(|k| ((k * 7919) % 1000) as f32 * 0.01)
+            .map(|k| {
+                let (y, x) = ((k / n) as f32, (k % n) as f32);
+                1.5 * (0.2 * x).sin() * (0.13 * y).cos() + 0.01 * x * y / 8.0
+            })
             .collect();
         let fi = wfs.focal_intensity(&phase, &mut ws).unwrap();
         let total: f64 = fi.iter().map(|&v| v as f64).sum();
-        assert!((total - 1.0).abs() < 1e-5, "focal power {total}");
+        assert!(total > 0.999 && total < 1.0 + 1e-5, "focal power {total}");
     }
 
     #[test]

@@ -374,7 +374,7 @@ mod tests {
         let s = sim(0.0);
         let na = s.num_actuators();
         let c: Vec<f32> = (0..na)
-            .map(|i| (((i * 7919) % 1000) as f32 / 500.0 - 1.0))
+            .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
             .collect();
         // Scale to 0.01 rad RMS phase over the pupil.
         let mut ws = s.workspace();

@@ -1,1 +1,274 @@
+//! Thin PyO3 binding of `nlwfs-core`: numpy in, numpy out, the GIL released during heavy calls.
+//!
+//! The public Python API lives in `python/nlwfs/`; this module (`nlwfs._native`) takes
+//! C-contiguous float32 arrays whose shapes the Python layer has already checked, and checks them
+//! again (the core returns errors; nothing here panics on bad input).
 
+use nlwfs_core::noise::stream_rng;
+use nlwfs_core::{Error, SimConfig};
+use numpy::ndarray::{Array2, Array3, Array4};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyValueError};
+use pyo3::prelude::*;
+use std::sync::Mutex;
+
+fn to_py(e: Error) -> PyErr {
+    match e {
+        Error::Io { ref source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
+            PyFileNotFoundError::new_err(e.to_string())
+        }
+        Error::Io { .. } => PyOSError::new_err(e.to_string()),
+        _ => PyValueError::new_err(e.to_string()),
+    }
+}
+
+fn slice<'a>(a: &'a PyReadonlyArrayDyn<'_, f32>, name: &str) -> PyResult<&'a [f32]> {
+    a.as_slice().map_err(|_| {
+        PyValueError::new_err(format!("`{name}` must be a C-contiguous float32 array"))
+    })
+}
+
+fn check_shape(a: &PyReadonlyArrayDyn<'_, f32>, name: &str, expected: &[usize]) -> PyResult<()> {
+    if a.shape() != expected {
+        return Err(PyValueError::new_err(format!(
+            "`{name}` must have shape {expected:?}, got {:?}",
+            a.shape()
+        )));
+    }
+    Ok(())
+}
+
+/// The simulated DM + g-ODWFS + photon-noise system of one configuration.
+#[pyclass(frozen, module = "nlwfs._native")]
+struct Simulator {
+    sim: nlwfs_core::Simulator,
+    ws: Mutex<nlwfs_core::Workspace>,
+}
+
+#[pymethods]
+impl Simulator {
+    #[new]
+    fn new(py: Python<'_>, config_json: &str) -> PyResult<Self> {
+        let cfg = SimConfig::from_json(config_json).map_err(to_py)?;
+        let sim = py
+            .detach(|| nlwfs_core::Simulator::new(&cfg))
+            .map_err(to_py)?;
+        let ws = Mutex::new(sim.workspace());
+        Ok(Simulator { sim, ws })
+    }
+
+    #[getter]
+    fn num_actuators(&self) -> usize {
+        self.sim.num_actuators()
+    }
+
+    #[getter]
+    fn num_measurements(&self) -> usize {
+        self.sim.num_measurements()
+    }
+
+    #[getter]
+    fn config_json(&self) -> String {
+        self.sim.config().to_json()
+    }
+
+    #[getter]
+    fn pupil_mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<bool>> {
+        let n = self.sim.pupil_pixels();
+        Array2::from_shape_vec((n, n), self.sim.pupil_mask().to_vec())
+            .expect("mask shape")
+            .into_pyarray(py)
+    }
+
+    #[getter]
+    fn valid_mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<bool>> {
+        let n = self.sim.output_pixels();
+        Array2::from_shape_vec((n, n), self.sim.valid_mask().to_vec())
+            .expect("mask shape")
+            .into_pyarray(py)
+    }
+
+    #[getter]
+    fn actuator_positions<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let p = self.sim.dm().positions();
+        let v: Vec<f64> = p.iter().flat_map(|&(x, y)| [x, y]).collect();
+        Array2::from_shape_vec((p.len(), 2), v)
+            .expect("positions shape")
+            .into_pyarray(py)
+    }
+
+    /// DM phase (rad) on the pupil grid for coefficients `(n_act,)`.
+    fn dm_phase<'py>(
+        &self,
+        py: Python<'py>,
+        coeffs: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        check_shape(&coeffs, "coeffs", &[self.sim.num_actuators()])?;
+        let c = slice(&coeffs, "coeffs")?;
+        let n = self.sim.pupil_pixels();
+        let mut out = vec![0f32; n * n];
+        py.detach(|| self.sim.dm_phase_into(c, &mut out))
+            .map_err(to_py)?;
+        let out: Vec<f64> = out.into_iter().map(f64::from).collect();
+        Ok(Array2::from_shape_vec((n, n), out)
+            .expect("phase shape")
+            .into_pyarray(py))
+    }
+
+    /// Pupil images (x+, x-, y+, y-) as fractions of the input light, `(4, n_out, n_out)`.
+    fn pupil_images<'py>(
+        &self,
+        py: Python<'py>,
+        phase: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray3<f64>>> {
+        let n = self.sim.pupil_pixels();
+        check_shape(&phase, "phase", &[n, n])?;
+        let ph = slice(&phase, "phase")?;
+        let no = self.sim.output_pixels();
+        let img = py.detach(|| -> nlwfs_core::Result<Vec<f64>> {
+            let mut ws = self
+                .ws
+                .lock()
+                .map_err(|_| Error::value("workspace", "poisoned"))?;
+            self.sim.pupil_images(ph, &mut ws)?;
+            Ok(ws.images.iter().map(|&v| v as f64).collect())
+        });
+        let img = img.map_err(to_py)?;
+        Ok(Array3::from_shape_vec((4, no, no), img)
+            .expect("images shape")
+            .into_pyarray(py))
+    }
+
+    /// Normalised differences `(2, n_out, n_out)` of a pupil phase `(n, n)` (rad).
+    #[pyo3(signature = (phase, photons=None, seed=0))]
+    fn measure_phase<'py>(
+        &self,
+        py: Python<'py>,
+        phase: PyReadonlyArrayDyn<'py, f32>,
+        photons: Option<f64>,
+        seed: u64,
+    ) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        let n = self.sim.pupil_pixels();
+        check_shape(&phase, "phase", &[n, n])?;
+        let ph = slice(&phase, "phase")?;
+        let no = self.sim.output_pixels();
+        let mut out = vec![0f32; self.sim.map_len()];
+        py.detach(|| -> nlwfs_core::Result<()> {
+            let mut ws = self
+                .ws
+                .lock()
+                .map_err(|_| Error::value("workspace", "poisoned"))?;
+            let mut rng = stream_rng(seed, 0);
+            self.sim
+                .measure_phase_into(ph, photons, Some(&mut rng), &mut ws, &mut out)
+        })
+        .map_err(to_py)?;
+        Ok(Array3::from_shape_vec((2, no, no), out)
+            .expect("map shape")
+            .into_pyarray(py))
+    }
+
+    /// Normalised differences `(B, 2, n_out, n_out)` for DM coefficients `(B, n_act)`, on all
+    /// cores; sample `b` uses noise stream `first_index + b` of `seed`.
+    #[pyo3(signature = (coeffs, photons=None, seed=0, first_index=0))]
+    fn measure_batch<'py>(
+        &self,
+        py: Python<'py>,
+        coeffs: PyReadonlyArrayDyn<'py, f32>,
+        photons: Option<f64>,
+        seed: u64,
+        first_index: u64,
+    ) -> PyResult<Bound<'py, PyArray4<f32>>> {
+        let na = self.sim.num_actuators();
+        let shape = coeffs.shape().to_vec();
+        if shape.len() != 2 || shape[1] != na {
+            return Err(PyValueError::new_err(format!(
+                "`coeffs` must have shape (B, {na}), got {shape:?}"
+            )));
+        }
+        let c = slice(&coeffs, "coeffs")?;
+        let b = shape[0];
+        let no = self.sim.output_pixels();
+        let mut out = vec![0f32; b * self.sim.map_len()];
+        py.detach(|| {
+            self.sim
+                .measure_batch(c, photons, seed, first_index, &mut out)
+        })
+        .map_err(to_py)?;
+        Ok(Array4::from_shape_vec((b, 2, no, no), out)
+            .expect("batch shape")
+            .into_pyarray(py))
+    }
+
+    /// Measurement vectors `(..., n_meas)` from maps `(..., 2, n_out, n_out)`.
+    fn map_to_vector<'py>(
+        &self,
+        py: Python<'py>,
+        maps: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let ml = self.sim.map_len();
+        let m = slice(&maps, "maps")?;
+        if m.len() % ml != 0 {
+            return Err(PyValueError::new_err(format!(
+                "`maps` must hold whole (2, n_out, n_out) maps, got shape {:?}",
+                maps.shape()
+            )));
+        }
+        let b = m.len() / ml;
+        let nm = self.sim.num_measurements();
+        let mut out = vec![0f32; b * nm];
+        for (src, dst) in m.chunks(ml).zip(out.chunks_mut(nm)) {
+            self.sim.map_to_vector(src, dst).map_err(to_py)?;
+        }
+        Ok(Array2::from_shape_vec((b, nm), out)
+            .expect("vector shape")
+            .into_pyarray(py))
+    }
+
+    /// Maps `(B, 2, n_out, n_out)` from measurement vectors `(B, n_meas)`.
+    fn vector_to_map<'py>(
+        &self,
+        py: Python<'py>,
+        vectors: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray4<f32>>> {
+        let nm = self.sim.num_measurements();
+        let v = slice(&vectors, "vectors")?;
+        if v.len() % nm != 0 {
+            return Err(PyValueError::new_err(format!(
+                "`vectors` must hold whole ({nm},) vectors, got shape {:?}",
+                vectors.shape()
+            )));
+        }
+        let b = v.len() / nm;
+        let ml = self.sim.map_len();
+        let no = self.sim.output_pixels();
+        let mut out = vec![0f32; b * ml];
+        for (src, dst) in v.chunks(nm).zip(out.chunks_mut(ml)) {
+            self.sim.vector_to_map(src, dst).map_err(to_py)?;
+        }
+        Ok(Array4::from_shape_vec((b, 2, no, no), out)
+            .expect("map shape")
+            .into_pyarray(py))
+    }
+}
+
+/// Validate a config JSON with the core's rules; raises ValueError naming the field.
+#[pyfunction]
+fn validate_config(config_json: &str) -> PyResult<()> {
+    SimConfig::from_json(config_json).map(|_| ()).map_err(to_py)
+}
+
+/// Number of threads of the global rayon pool.
+#[pyfunction]
+fn num_threads() -> usize {
+    rayon::current_num_threads()
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Simulator>()?;
+    m.add_function(wrap_pyfunction!(validate_config, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

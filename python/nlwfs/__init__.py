@@ -1,0 +1,13 @@
+"""nlwfs: nonlinear wavefront reconstruction for Fourier-based wavefront sensors.
+
+A Rust core (g-ODWFS optics, deformable mirror, photon noise, atmosphere, MVM and CNN
+reconstructors) with a numpy-in, numpy-out Python front. Reproduces Landman & Haffert 2020.
+"""
+
+from . import _native
+from .config import PRESETS, Config
+from .simulator import Simulator
+
+__version__ = _native.__version__
+
+__all__ = ["Config", "PRESETS", "Simulator", "__version__"]

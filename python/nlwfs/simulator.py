@@ -1,0 +1,140 @@
+"""The simulated system: deformable mirror + g-ODWFS + photon noise (Rust core)."""
+
+from __future__ import annotations
+
+import secrets
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _native
+from .config import Config
+
+__all__ = ["Simulator"]
+
+
+def _as_f32(x: ArrayLike, name: str, shape: tuple[int, ...]) -> NDArray[np.float32]:
+    a = np.asarray(x)
+    if a.dtype.kind not in "fiu":
+        raise ValueError(f"`{name}` must be a real numeric array, got dtype {a.dtype}")
+    if a.shape != shape:
+        raise ValueError(f"`{name}` must have shape {shape}, got {a.shape}")
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"`{name}` contains NaN or infinite values")
+    return a
+
+
+def _seed(seed: int | None) -> int:
+    if seed is None:
+        return secrets.randbits(63)
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"`seed` must be a non-negative integer or None, got {seed!r}")
+    return int(seed)
+
+
+def _photons(photons: float | None) -> float | None:
+    if photons is None:
+        return None
+    p = float(photons)
+    if not np.isfinite(p) or p <= 0:
+        raise ValueError(f"`photons` must be a finite number > 0 or None, got {photons!r}")
+    return p
+
+
+class Simulator:
+    """Forward model of one :class:`Config`.
+
+    Shapes: ``n = config.pupil_pixels`` (256), ``m = config.output_pixels`` (64),
+    ``n_act = num_actuators`` (848). Phases are radians at the sensing wavelength; DM
+    coefficients are radians per unit influence function. Measurements are the normalised
+    differences ``(I+ - I-) / (I+ + I-)`` for x and y, zero outside ``valid_mask``.
+    Pupil images are upright (see ``crates/core/src/odwfs.rs``).
+    """
+
+    def __init__(self, config: Config) -> None:
+        if not isinstance(config, Config):
+            raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
+        self.config = config
+        self._sim = _native.Simulator(config.core_json())
+        self.num_actuators: int = self._sim.num_actuators
+        self.num_measurements: int = self._sim.num_measurements
+        self.pupil_mask: NDArray[np.bool_] = self._sim.pupil_mask
+        self.valid_mask: NDArray[np.bool_] = self._sim.valid_mask
+        self.actuator_positions: NDArray[np.float64] = self._sim.actuator_positions
+        n, m = config.pupil_pixels, config.output_pixels
+        self._phase_shape = (n, n)
+        self._map_shape = (2, m, m)
+
+    def __repr__(self) -> str:
+        c = self.config
+        return (
+            f"Simulator({c.name!r}: {c.pupil_pixels} px pupil, {c.output_pixels} px images, "
+            f"beta={c.beta:.3g}, {self.num_actuators} actuators, {self.num_measurements} "
+            "measurements)"
+        )
+
+    def dm_phase(self, coeffs: ArrayLike) -> NDArray[np.float64]:
+        """DM phase ``(n, n)`` float64 (rad) for ``coeffs`` ``(n_act,)``."""
+        c = _as_f32(coeffs, "coeffs", (self.num_actuators,))
+        return self._sim.dm_phase(c)
+
+    def pupil_images(self, phase: ArrayLike) -> NDArray[np.float64]:
+        """The four pupil images (x+, x-, y+, y-), ``(4, m, m)`` float64, as fractions of the
+        input light, for a pupil ``phase`` ``(n, n)`` (rad). Noiseless."""
+        p = _as_f32(phase, "phase", self._phase_shape)
+        return self._sim.pupil_images(p)
+
+    def measure_phase(
+        self, phase: ArrayLike, photons: float | None = None, seed: int | None = None
+    ) -> NDArray[np.float32]:
+        """Normalised differences ``(2, m, m)`` float32 of a pupil ``phase`` ``(n, n)`` (rad).
+
+        ``photons=None`` is noiseless; otherwise Poisson noise for ``photons`` per frame from the
+        stream ``seed`` (``None``: fresh entropy, not reproducible)."""
+        p = _as_f32(phase, "phase", self._phase_shape)
+        return self._sim.measure_phase(p, _photons(photons), _seed(seed))
+
+    def measure(
+        self, coeffs: ArrayLike, photons: float | None = None, seed: int | None = None
+    ) -> NDArray[np.float32]:
+        """``measure_phase(dm_phase(coeffs))``, without the float64 round trip."""
+        c = _as_f32(coeffs, "coeffs", (self.num_actuators,))
+        return self._sim.measure_batch(c[None, :], _photons(photons), _seed(seed), 0)[0]
+
+    def measure_batch(
+        self,
+        coeffs: ArrayLike,
+        photons: float | None = None,
+        seed: int | None = None,
+        first_index: int = 0,
+    ) -> NDArray[np.float32]:
+        """Normalised differences ``(B, 2, m, m)`` for ``coeffs`` ``(B, n_act)``, on all cores with
+        the GIL released. Sample ``b`` draws its noise from stream ``first_index + b`` of
+        ``seed``, so any split of a batch gives the same bytes."""
+        a = np.asarray(coeffs)
+        if a.ndim != 2:
+            raise ValueError(f"`coeffs` must have shape (B, {self.num_actuators}), got {a.shape}")
+        c = _as_f32(a, "coeffs", (a.shape[0], self.num_actuators))
+        if isinstance(first_index, bool) or int(first_index) < 0:
+            raise ValueError(f"`first_index` must be a non-negative integer, got {first_index!r}")
+        return self._sim.measure_batch(c, _photons(photons), _seed(seed), int(first_index))
+
+    def to_vector(self, maps: ArrayLike) -> NDArray[np.float32]:
+        """Measurement vectors ``(..., num_measurements)`` (valid pixels, x then y) from maps
+        ``(..., 2, m, m)``."""
+        a = np.ascontiguousarray(maps, dtype=np.float32)
+        if a.shape[-3:] != self._map_shape:
+            raise ValueError(f"`maps` must end in shape {self._map_shape}, got {a.shape}")
+        v = self._sim.map_to_vector(a)
+        return v.reshape(a.shape[:-3] + (self.num_measurements,))
+
+    def to_map(self, vectors: ArrayLike) -> NDArray[np.float32]:
+        """Maps ``(..., 2, m, m)`` from measurement vectors ``(..., num_measurements)``."""
+        a = np.ascontiguousarray(vectors, dtype=np.float32)
+        if a.shape[-1:] != (self.num_measurements,):
+            raise ValueError(
+                f"`vectors` must end in shape ({self.num_measurements},), got {a.shape}"
+            )
+        m = self._sim.vector_to_map(a)
+        return m.reshape(a.shape[:-1] + self._map_shape)

@@ -1,0 +1,61 @@
+"""Config presets, immutability and validation."""
+
+import dataclasses
+
+import nlwfs
+import pytest
+
+
+def test_paper_preset_matches_table1():
+    c = nlwfs.Config.preset("paper")
+    assert c.wavelength_m == 1e-6 and c.diameter_m == 8.0
+    assert c.pupil_pixels == 256 and c.output_pixels == 64
+    assert c.filter_halfwidth_lod == 50 and c.focal_sampling == 2
+    assert c.actuators_across == 32 and c.photons == 1e6
+    assert c.gain == 0.3 and c.leakage == 0.003 and c.loop_hz == 1000
+    assert c.r0_wavelength_m == 550e-9
+
+
+def test_immutable_and_replace():
+    c = nlwfs.Config.preset("paper")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.beta = 0.5
+    d = c.replace(beta=1.0)
+    assert d.beta == 1.0 and c.beta == pytest.approx(1 / 3)
+    assert d.hash() != c.hash()
+    assert c.replace(name="other").hash() == c.hash()
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("beta", -0.1),
+        ("beta", 1.5),
+        ("photons", 0),
+        ("photons", -5),
+        ("pupil_pixels", 0),
+        ("output_pixels", -1),
+        ("diameter_m", 0.0),
+        ("filter_halfwidth_lod", 1000.0),
+        ("focal_sampling", 2.3),
+        ("gain", 2.5),
+        ("r0_m", 0.0),
+        ("wind_ms", -1.0),
+        ("pupil_pixels", 12.5),
+    ],
+)
+def test_invalid_values_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        nlwfs.Config.preset("paper", **{field: value})
+
+
+def test_unknown_field_and_preset():
+    with pytest.raises(ValueError, match="unknown config field"):
+        nlwfs.Config.preset("paper", colour="blue")
+    with pytest.raises(ValueError, match="unknown preset"):
+        nlwfs.Config.preset("nope")
+
+
+def test_json_round_trip():
+    c = nlwfs.Config.preset("quick", beta=1.0)
+    assert nlwfs.Config.from_json(c.to_json()) == c

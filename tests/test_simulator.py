@@ -1,0 +1,135 @@
+"""Python API of the simulator: shapes, contract, physics checks, bad input."""
+
+import nlwfs
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return nlwfs.Simulator(nlwfs.Config.preset("paper"))
+
+
+@pytest.fixture(scope="module")
+def small():
+    cfg = nlwfs.Config.preset(
+        "paper", pupil_pixels=64, output_pixels=16, actuators_across=8, filter_halfwidth_lod=16
+    )
+    return nlwfs.Simulator(cfg)
+
+
+def test_paper_contract(paper):
+    assert paper.num_actuators == 848
+    assert paper.num_measurements == 6456
+    assert paper.pupil_mask.shape == (256, 256) and paper.pupil_mask.dtype == bool
+    assert paper.pupil_mask.sum() == 51_468
+    assert paper.valid_mask.shape == (64, 64) and paper.valid_mask.sum() == 3_228
+    c = np.zeros(848)
+    ph = paper.dm_phase(c)
+    assert ph.shape == (256, 256) and ph.dtype == np.float64
+    img = paper.pupil_images(ph)
+    assert img.shape == (4, 64, 64) and img.dtype == np.float64
+    m = paper.measure_phase(ph)
+    assert m.shape == (2, 64, 64) and m.dtype == np.float32
+    assert np.abs(m).max() < 1e-6
+    b = paper.measure_batch(np.zeros((3, 848)))
+    assert b.shape == (3, 2, 64, 64) and b.dtype == np.float32
+
+
+def test_quick_preset_sizes():
+    s = nlwfs.Simulator(nlwfs.Config.preset("quick"))
+    assert s.num_actuators == 216
+    assert s.pupil_mask.shape == (128, 128)
+
+
+def test_measure_equals_measure_phase_of_dm_phase(small):
+    rng = np.random.default_rng(1)
+    c = rng.normal(0, 0.3, small.num_actuators)
+    a = small.measure(c)
+    b = small.measure_phase(small.dm_phase(c))
+    np.testing.assert_allclose(a, b, atol=2e-6)
+
+
+def test_dm_phase_is_sum_of_influence_functions(small):
+    n = small.num_actuators
+    rng = np.random.default_rng(2)
+    c = rng.normal(0, 1, n)
+    eye = np.eye(n)
+    basis = np.stack([small.dm_phase(eye[i]) for i in range(n)])
+    np.testing.assert_allclose(small.dm_phase(c), np.tensordot(c, basis, 1), atol=1e-5)
+
+
+def test_pupil_images_conserve_light(paper):
+    img = paper.pupil_images(np.zeros((256, 256)))
+    # Focal square holds ~99.7 % of the light; sampling on D x D loses a few per cent more.
+    assert 0.95 < img.sum() < 1.0
+    np.testing.assert_allclose(img[0].sum() + img[1].sum(), img[2].sum() + img[3].sum(), rtol=1e-5)
+
+
+def test_tilt_sign(paper):
+    n = 256
+    x = (np.arange(n) + 0.5) / n - 0.5  # in units of D
+    X, Y = np.meshgrid(x, x)
+    m = paper.measure_phase(8.0 * X)  # +8 rad across the pupil in x
+    v = paper.to_vector(m)
+    nv = v.size // 2
+    assert v[:nv].mean() > 0.01
+    assert abs(v[nv:].mean()) < 1e-3 * v[:nv].mean()
+    m = paper.measure_phase(-8.0 * Y)
+    v = paper.to_vector(m)
+    assert v[nv:].mean() < -0.01
+
+
+def test_noise_is_seeded(small):
+    c = np.full(small.num_actuators, 0.1)
+    a = small.measure(c, photons=1e5, seed=3)
+    b = small.measure(c, photons=1e5, seed=3)
+    d = small.measure(c, photons=1e5, seed=4)
+    assert a.tobytes() == b.tobytes()
+    assert not np.array_equal(a, d)
+    clean = small.measure(c)
+    assert 0 < np.abs(a - clean).max() < 0.5
+
+
+def test_batch_split_gives_same_bytes(small):
+    rng = np.random.default_rng(5)
+    c = rng.normal(0, 0.2, (10, small.num_actuators))
+    full = small.measure_batch(c, photons=1e6, seed=9)
+    part = small.measure_batch(c[4:], photons=1e6, seed=9, first_index=4)
+    assert full[4:].tobytes() == part.tobytes()
+
+
+def test_vector_map_round_trip(small):
+    rng = np.random.default_rng(6)
+    m = small.measure(rng.normal(0, 0.5, small.num_actuators))
+    v = small.to_vector(m)
+    assert v.shape == (small.num_measurements,)
+    np.testing.assert_array_equal(small.to_map(v), m)
+
+
+@pytest.mark.parametrize(
+    "call",
+    [
+        lambda s: s.dm_phase(np.zeros(5)),
+        lambda s: s.dm_phase(np.full(s.num_actuators, np.nan)),
+        lambda s: s.pupil_images(np.zeros((10, 10))),
+        lambda s: s.measure_phase(np.zeros((64, 64)), photons=-1),
+        lambda s: s.measure_phase(np.zeros((64, 64)), photons=10, seed=-1),
+        lambda s: s.measure_batch(np.zeros(s.num_actuators)),
+        lambda s: s.measure_batch(np.zeros((2, 3))),
+        lambda s: s.dm_phase(np.array(["a"] * s.num_actuators)),
+    ],
+)
+def test_bad_input_raises_value_error(small, call):
+    with pytest.raises(ValueError):
+        call(small)
+
+
+def test_error_messages_name_the_problem(small):
+    with pytest.raises(ValueError, match=r"shape \(64, 64\)"):
+        small.pupil_images(np.zeros((10, 10)))
+
+
+def test_bad_type_for_config():
+    with pytest.raises(ValueError):
+        nlwfs.Simulator({"beta": 0})
