@@ -2,7 +2,6 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use nlwfs_core::noise::stream_rng;
 use nlwfs_core::{SimConfig, Simulator};
-use rand_chacha::ChaCha8Rng;
 use std::hint::black_box;
 
 fn bench(c: &mut Criterion) {
@@ -31,7 +30,7 @@ fn bench(c: &mut Criterion) {
         });
         g.bench_function("frame_noiseless", |b| {
             b.iter(|| {
-                sim.measure_into::<ChaCha8Rng>(black_box(&coeffs), None, None, &mut ws, &mut out)
+                sim.measure_into(black_box(&coeffs), None, None, &mut ws, &mut out)
                     .unwrap()
             })
         });

@@ -25,6 +25,8 @@ struct Kernel {
     size: usize,
     /// Row-major `size x size` values.
     values: Vec<f32>,
+    /// Per patch row, the column range `[start, end)` holding the nonzero values.
+    spans: Vec<(usize, usize)>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -107,8 +109,24 @@ impl DeformableMirror {
                             }
                         }
                     }
+                    let spans = (0..size)
+                        .map(|r| {
+                            let row = &values[r * size..(r + 1) * size];
+                            match row.iter().position(|&v| v != 0.0) {
+                                Some(a) => (
+                                    a,
+                                    size - row.iter().rev().position(|&v| v != 0.0).unwrap_or(0),
+                                ),
+                                None => (0, 0),
+                            }
+                        })
+                        .collect();
                     keys.push((fx, fy));
-                    kernels.push(Kernel { size, values });
+                    kernels.push(Kernel {
+                        size,
+                        values,
+                        spans,
+                    });
                     kernels.len() - 1
                 }
             };
@@ -153,29 +171,20 @@ impl DeformableMirror {
 
     /// `out += sum_i coeffs[i] * f_i` (lengths checked by the caller).
     pub(crate) fn add_phase(&self, coeffs: &[f32], out: &mut [f32]) {
-        let n = self.grid.n as isize;
-        for (p, &c) in self.placements.iter().zip(coeffs) {
-            if c == 0.0 {
-                continue;
-            }
-            let k = &self.kernels[p.kernel];
-            let s = k.size as isize;
-            let c0 = p.col0.max(0);
-            let c1 = (p.col0 + s).min(n);
-            if c1 <= c0 {
-                continue;
-            }
-            for r in 0..s {
-                let row = p.row0 + r;
-                if row < 0 || row >= n {
-                    continue;
-                }
-                let krow =
-                    &k.values[(r * s + (c0 - p.col0)) as usize..(r * s + (c1 - p.col0)) as usize];
-                let orow = &mut out[(row * n + c0) as usize..(row * n + c1) as usize];
-                kernels::axpy(c, krow, orow);
-            }
+        add_patches(self.grid.n, &self.kernels, &self.placements, coeffs, out);
+    }
+
+    /// Adjoint of the DM: `out[i] = sum_pixels f_i * weight * phase` (`out`: `n_act`).
+    pub fn adjoint_into(&self, phase: &[f32], weight: &[f32], out: &mut [f32]) -> Result<()> {
+        let n = self.grid.n;
+        if phase.len() != n * n || weight.len() != n * n {
+            return Err(Error::shape("phase", n * n, phase.len().min(weight.len())));
         }
+        if out.len() != self.num_actuators() {
+            return Err(Error::shape("coeffs", self.num_actuators(), out.len()));
+        }
+        project_patches(n, &self.kernels, &self.placements, phase, weight, out);
+        Ok(())
     }
 
     /// The influence function of actuator `i` on the pupil grid (`n * n`).
@@ -191,6 +200,83 @@ impl DeformableMirror {
         let mut out = vec![0f32; self.grid.n * self.grid.n];
         self.phase_into(&c, &mut out)?;
         Ok(out)
+    }
+}
+
+kernels::dispatched! {
+    /// Add `c_i * patch_i` for every actuator, row by row over each patch's nonzero span.
+    fn add_patches(
+        n: usize,
+        kernels: &[Kernel],
+        placements: &[Placement],
+        coeffs: &[f32],
+        out: &mut [f32],
+    ) {
+        let n = n as isize;
+        for (p, &c) in placements.iter().zip(coeffs) {
+            if c == 0.0 {
+                continue;
+            }
+            let k = &kernels[p.kernel];
+            let s = k.size as isize;
+            for r in 0..s {
+                let row = p.row0 + r;
+                if row < 0 || row >= n {
+                    continue;
+                }
+                let (a, b) = k.spans[r as usize];
+                let c0 = (p.col0 + a as isize).max(0);
+                let c1 = (p.col0 + b as isize).min(n);
+                if c1 <= c0 {
+                    continue;
+                }
+                let kr = &k.values[(r * s + c0 - p.col0) as usize..(r * s + c1 - p.col0) as usize];
+                let orow = &mut out[(row * n + c0) as usize..(row * n + c1) as usize];
+                for (o, v) in orow.iter_mut().zip(kr) {
+                    *o += c * *v;
+                }
+            }
+        }
+    }
+}
+
+kernels::dispatched! {
+    /// `out[i] = sum over patch i of kernel * weight * phase`.
+    fn project_patches(
+        n: usize,
+        kernels: &[Kernel],
+        placements: &[Placement],
+        phase: &[f32],
+        weight: &[f32],
+        out: &mut [f32],
+    ) {
+        let n = n as isize;
+        for (p, o) in placements.iter().zip(out.iter_mut()) {
+            let k = &kernels[p.kernel];
+            let s = k.size as isize;
+            let mut acc = 0f32;
+            for r in 0..s {
+                let row = p.row0 + r;
+                if row < 0 || row >= n {
+                    continue;
+                }
+                let (a, b) = k.spans[r as usize];
+                let c0 = (p.col0 + a as isize).max(0);
+                let c1 = (p.col0 + b as isize).min(n);
+                if c1 <= c0 {
+                    continue;
+                }
+                let kr = &k.values[(r * s + c0 - p.col0) as usize..(r * s + c1 - p.col0) as usize];
+                let lo = (row * n + c0) as usize;
+                let hi = (row * n + c1) as usize;
+                let mut part = 0f32;
+                for ((v, ph), w) in kr.iter().zip(&phase[lo..hi]).zip(&weight[lo..hi]) {
+                    part += *v * *ph * *w;
+                }
+                acc += part;
+            }
+            *o = acc;
+        }
     }
 }
 
@@ -272,6 +358,40 @@ mod tests {
         for k in 0..n * n {
             assert!((p12[k] - p1[k] - p2[k]).abs() < 1e-5);
         }
+    }
+
+    #[test]
+    fn adjoint_is_the_transpose() {
+        // <F c, w phi> == <c, F^T w phi> for random c and phi.
+        let cfg = SimConfig {
+            pupil_pixels: 64,
+            output_pixels: 16,
+            actuators_across: 8,
+            filter_halfwidth_lod: 16.0,
+            ..SimConfig::default()
+        };
+        let dm = DeformableMirror::new(&cfg).unwrap();
+        let n = 64;
+        let na = dm.num_actuators();
+        let c: Vec<f32> = (0..na)
+            .map(|i| ((i * 31 % 17) as f32 - 8.0) * 0.1)
+            .collect();
+        let ph: Vec<f32> = (0..n * n)
+            .map(|k| ((k * 7 % 23) as f32 - 11.0) * 0.05)
+            .collect();
+        let w: Vec<f32> = (0..n * n).map(|k| (k % 3) as f32).collect();
+        let mut fc = vec![0f32; n * n];
+        dm.phase_into(&c, &mut fc).unwrap();
+        let lhs: f64 = (0..n * n)
+            .map(|k| fc[k] as f64 * w[k] as f64 * ph[k] as f64)
+            .sum();
+        let mut ft = vec![0f32; na];
+        dm.adjoint_into(&ph, &w, &mut ft).unwrap();
+        let rhs: f64 = (0..na).map(|i| c[i] as f64 * ft[i] as f64).sum();
+        assert!(
+            (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
+            "{lhs} vs {rhs}"
+        );
     }
 
     #[test]

@@ -7,23 +7,25 @@
 
 use rustfft::num_complex::Complex32;
 
+/// Whether this CPU runs the AVX2 + FMA variants.
 #[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
+#[inline]
+pub fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// Define a kernel once, with a portable version and an AVX2 version dispatched at run time.
 macro_rules! dispatched {
-    ($(#[$m:meta])* pub fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+    ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
         $(#[$m])*
-        pub fn $name($($arg: $ty),*) {
+        $vis fn $name($($arg: $ty),*) {
             #[inline(always)]
             fn imp($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) { imp($($arg),*) }
-                if has_avx2_fma() {
+                if $crate::kernels::has_avx2_fma() {
                     // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                     return unsafe { avx2($($arg),*) };
                 }
@@ -32,15 +34,7 @@ macro_rules! dispatched {
         }
     };
 }
-
-dispatched! {
-    /// `y += a * x` (lengths must match; extra elements of the longer slice are ignored).
-    pub fn axpy(a: f32, x: &[f32], y: &mut [f32]) {
-        for (yi, xi) in y.iter_mut().zip(x) {
-            *yi += a * *xi;
-        }
-    }
-}
+pub(crate) use dispatched;
 
 const FRAC_2_PI: f32 = std::f32::consts::FRAC_2_PI;
 // pi/2 split in three parts for Cody-Waite range reduction (cephes).
@@ -119,13 +113,5 @@ mod tests {
             let (s, c) = sincos(ph[i] + tw[i] + 0.25);
             assert_eq!(a[i], Complex32::new(amp[i] * c, amp[i] * s));
         }
-    }
-
-    #[test]
-    fn axpy_adds() {
-        let x = [1.0f32, 2.0, 3.0];
-        let mut y = [1.0f32; 3];
-        axpy(2.0, &x, &mut y);
-        assert_eq!(y, [3.0, 5.0, 7.0]);
     }
 }

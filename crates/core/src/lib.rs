@@ -16,9 +16,12 @@ pub mod kernels;
 pub mod noise;
 pub mod odwfs;
 pub mod simulator;
+pub mod strehl;
 
 #[cfg(feature = "wip-atmosphere")]
 pub mod atmosphere;
+#[cfg(feature = "wip-atmosphere")]
+pub mod closed_loop;
 #[cfg(feature = "wip-mvm")]
 pub mod mvm;
 

@@ -52,7 +52,23 @@ fn log_factorial(k: f64) -> f64 {
     (x - 0.5) * x.ln() - x + 0.5 * (std::f64::consts::TAU).ln() + series
 }
 
+crate::kernels::dispatched! {
+    /// Replace each expected count `x[i] * scale` by a Poisson variate of that mean.
+    fn poisson_fill(rng: &mut ChaCha8Rng, scale: f32, x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = poisson(rng, (*v * scale).max(0.0) as f64) as f32;
+        }
+    }
+}
+
+/// Poisson variates for expected counts `x[i] * scale`, in place (vectorised build where the CPU
+/// allows; the same values either way).
+pub fn add_poisson_noise(rng: &mut ChaCha8Rng, scale: f32, x: &mut [f32]) {
+    poisson_fill(rng, scale, x)
+}
+
 /// One Poisson variate of mean `lam` (>= 0; NaN or negative give 0).
+#[inline(always)]
 pub fn poisson<R: Rng + ?Sized>(rng: &mut R, lam: f64) -> f64 {
     if lam.is_nan() || lam <= 0.0 {
         return 0.0;
@@ -70,11 +86,10 @@ pub fn poisson<R: Rng + ?Sized>(rng: &mut R, lam: f64) -> f64 {
             }
         }
     }
+    // PTRS; the logarithms are only needed on the (rare) slow path.
     let slam = lam.sqrt();
-    let loglam = lam.ln();
     let b = 0.931 + 2.53 * slam;
     let a = -0.059 + 0.02483 * b;
-    let invalpha = 1.1239 + 1.1328 / (b - 3.4);
     let vr = 0.9277 - 3.6224 / (b - 2.0);
     loop {
         let u = uniform(rng) - 0.5;
@@ -87,7 +102,9 @@ pub fn poisson<R: Rng + ?Sized>(rng: &mut R, lam: f64) -> f64 {
         if k < 0.0 || (us < 0.013 && v > us) {
             continue;
         }
-        if v.ln() + invalpha.ln() - (a / (us * us) + b).ln() <= -lam + k * loglam - log_factorial(k)
+        let invalpha = 1.1239 + 1.1328 / (b - 3.4);
+        if v.ln() + invalpha.ln() - (a / (us * us) + b).ln()
+            <= -lam + k * lam.ln() - log_factorial(k)
         {
             return k;
         }

@@ -9,9 +9,9 @@ use crate::config::SimConfig;
 use crate::dm::DeformableMirror;
 use crate::error::{Error, Result};
 use crate::grid::Grid;
-use crate::noise::{poisson, stream_rng};
+use crate::noise::{add_poisson_noise, stream_rng};
 use crate::odwfs::{Odwfs, OdwfsWorkspace};
-use rand::Rng;
+use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 /// Deformable mirror, sensor and noise model of one configuration. Immutable and `Sync`: share
@@ -158,20 +158,17 @@ impl Simulator {
     }
 
     /// Replace `images` (fractions of the light) by Poisson photon counts for `photons` in total.
-    pub fn add_photon_noise<R: Rng + ?Sized>(&self, images: &mut [f32], photons: f64, rng: &mut R) {
-        let pf = photons as f32;
-        for v in images.iter_mut() {
-            *v = poisson(rng, (*v * pf).max(0.0) as f64) as f32;
-        }
+    pub fn add_photon_noise(&self, images: &mut [f32], photons: f64, rng: &mut ChaCha8Rng) {
+        add_poisson_noise(rng, photons as f32, images);
     }
 
     /// Measurement map (`2 n_out^2`) of a pupil phase (rad, `n x n`). `photons = None`: noiseless;
     /// otherwise Poisson noise drawn from `rng` (required then).
-    pub fn measure_phase_into<R: Rng + ?Sized>(
+    pub fn measure_phase_into(
         &self,
         phase: &[f32],
         photons: Option<f64>,
-        rng: Option<&mut R>,
+        rng: Option<&mut ChaCha8Rng>,
         ws: &mut Workspace,
         out: &mut [f32],
     ) -> Result<()> {
@@ -194,11 +191,11 @@ impl Simulator {
     }
 
     /// Measurement map of the DM shape `coeffs`; the DM phase is left in `ws.phase`.
-    pub fn measure_into<R: Rng + ?Sized>(
+    pub fn measure_into(
         &self,
         coeffs: &[f32],
         photons: Option<f64>,
-        rng: Option<&mut R>,
+        rng: Option<&mut ChaCha8Rng>,
         ws: &mut Workspace,
         out: &mut [f32],
     ) -> Result<()> {
@@ -297,7 +294,6 @@ impl Simulator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use rand_chacha::ChaCha8Rng;
 
     fn sim(beta: f64) -> Simulator {
         Simulator::new(&SimConfig {
@@ -310,7 +306,7 @@ mod tests {
     fn measure(s: &Simulator, phase: &[f32]) -> Vec<f32> {
         let mut ws = s.workspace();
         let mut out = vec![0f32; s.map_len()];
-        s.measure_phase_into::<ChaCha8Rng>(phase, None, None, &mut ws, &mut out)
+        s.measure_phase_into(phase, None, None, &mut ws, &mut out)
             .unwrap();
         out
     }
@@ -393,8 +389,7 @@ mod tests {
         let meas = |k: f32, ws: &mut Workspace| {
             let ck: Vec<f32> = c.iter().map(|v| v * scale * k).collect();
             let mut out = vec![0f32; s.map_len()];
-            s.measure_into::<ChaCha8Rng>(&ck, None, None, ws, &mut out)
-                .unwrap();
+            s.measure_into(&ck, None, None, ws, &mut out).unwrap();
             out
         };
         let s1 = meas(1.0, &mut ws);
@@ -512,11 +507,9 @@ mod tests {
         let mut out = vec![0f32; s.map_len()];
         let mut c = vec![0f32; s.num_actuators()];
         c[0] = f32::NAN;
+        assert!(s.measure_into(&c, None, None, &mut ws, &mut out).is_err());
         assert!(s
-            .measure_into::<ChaCha8Rng>(&c, None, None, &mut ws, &mut out)
-            .is_err());
-        assert!(s
-            .measure_into::<ChaCha8Rng>(&[0.0; 3], None, None, &mut ws, &mut out)
+            .measure_into(&[0.0; 3], None, None, &mut ws, &mut out)
             .is_err());
         let c = vec![0f32; s.num_actuators()];
         let mut rng = stream_rng(0, 0);

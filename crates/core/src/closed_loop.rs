@@ -1,0 +1,394 @@
+//! Closed-loop AO simulation: frozen-flow atmosphere, DM, g-ODWFS with photon noise, a pluggable
+//! reconstructor and a leaky integrator (Landman & Haffert 2020, section 3.4).
+//!
+//! Step `k` (time `k dt`):
+//! 1. residual phase `phi_res = phi_atm(t_k) - phi_DM(c_k)` (rad at the sensing wavelength);
+//! 2. record the on-axis Strehl and the piston-removed RMS of `phi_res` over the pupil;
+//! 3. the sensor measures `phi_res` (photon noise from the run's own stream);
+//! 4. the reconstructor returns `c_hat` (DM coefficients, rad per influence function);
+//! 5. `c_{k+1} = clip((1 - leakage) c_k + gain c_hat)`, applied at step `k + 1` (one frame of
+//!    delay); clipping at `+-stroke_limit_rad` is counted;
+//! 6. the atmosphere moves by `v dt`.
+
+use crate::atmosphere::Atmosphere;
+use crate::config::SimConfig;
+use crate::error::{Error, Result};
+use crate::noise::stream_rng;
+use crate::simulator::Simulator;
+use crate::strehl::PupilMetrics;
+use faer::linalg::solvers::DenseSolveCore;
+use faer::{Mat, Side};
+use rayon::prelude::*;
+
+/// What a reconstructor sees at one loop step.
+#[derive(Debug, Clone, Copy)]
+pub struct LoopInput<'a> {
+    /// Normalised differences, `2 x n_out x n_out` (x then y), 0 outside the valid pixels.
+    pub map: &'a [f32],
+    /// The valid-pixel measurement vector (x then y), `num_measurements`.
+    pub vector: &'a [f32],
+    /// The true residual phase (rad, `n x n`); only oracles may look at it.
+    pub residual_phase: &'a [f32],
+}
+
+/// A wavefront reconstructor usable in the loop: measurements in, DM coefficients out.
+pub trait Reconstructor: Send {
+    /// Write the coefficient estimate (`num_actuators`) into `out`.
+    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> Result<()>;
+}
+
+/// The best a DM can do: the least-squares fit of the true residual phase over the pupil
+/// (`c_hat = (F^T W F)^-1 F^T W phi_res`). With it the loop converges to the fitting error.
+#[derive(Debug, Clone)]
+pub struct OracleReconstructor {
+    dm: crate::dm::DeformableMirror,
+    weight: Vec<f32>,
+    /// `(F^T W F + eps I)^-1`, row-major `n_act x n_act`.
+    gram_inv: Vec<f32>,
+    proj: Vec<f32>,
+}
+
+impl OracleReconstructor {
+    /// Precompute the fitting matrix of `sim`'s DM over its pupil.
+    pub fn new(sim: &Simulator) -> Result<Self> {
+        let dm = sim.dm().clone();
+        let n = sim.pupil_pixels();
+        let na = dm.num_actuators();
+        let weight: Vec<f32> = sim.pupil_mask().iter().map(|&b| b as u8 as f32).collect();
+        let cols: Vec<Vec<f32>> = (0..na)
+            .into_par_iter()
+            .map_init(
+                || (vec![0f32; na], vec![0f32; n * n]),
+                |(c, ph), i| {
+                    c.iter_mut().for_each(|v| *v = 0.0);
+                    c[i] = 1.0;
+                    let mut col = vec![0f32; na];
+                    dm.phase_into(c, ph)
+                        .and_then(|_| dm.adjoint_into(ph, &weight, &mut col))
+                        .map(|_| col)
+                },
+            )
+            .collect::<Result<_>>()?;
+        let trace: f64 = (0..na).map(|i| cols[i][i] as f64).sum::<f64>() / na as f64;
+        let g = Mat::<f64>::from_fn(na, na, |i, j| {
+            0.5 * (cols[j][i] as f64 + cols[i][j] as f64) + if i == j { 1e-9 * trace } else { 0.0 }
+        });
+        let llt = g
+            .llt(Side::Lower)
+            .map_err(|e| Error::value("dm", format!("DM fitting matrix not positive: {e:?}")))?;
+        let inv = llt.inverse();
+        let gram_inv = (0..na * na).map(|k| inv[(k / na, k % na)] as f32).collect();
+        Ok(OracleReconstructor {
+            dm,
+            weight,
+            gram_inv,
+            proj: vec![0f32; na],
+        })
+    }
+
+    /// Least-squares DM fit of `phase` (rad, `n x n`) into `out`.
+    pub fn fit(&mut self, phase: &[f32], out: &mut [f32]) -> Result<()> {
+        self.dm.adjoint_into(phase, &self.weight, &mut self.proj)?;
+        let na = self.proj.len();
+        for (i, o) in out.iter_mut().enumerate().take(na) {
+            let row = &self.gram_inv[i * na..(i + 1) * na];
+            *o = row.iter().zip(&self.proj).map(|(a, b)| a * b).sum();
+        }
+        Ok(())
+    }
+}
+
+impl Reconstructor for OracleReconstructor {
+    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
+        self.fit(input.residual_phase, out)
+    }
+}
+
+/// Per-step record of one closed-loop run.
+#[derive(Debug, Clone, Default)]
+pub struct LoopTrace {
+    /// On-axis Strehl ratio at each step.
+    pub strehl: Vec<f32>,
+    /// Piston-removed residual phase RMS over the pupil (rad) at each step.
+    pub residual_rms: Vec<f32>,
+    /// Number of actuator updates clipped at the stroke limit.
+    pub clipped: u64,
+}
+
+/// Seed of one of the independent random streams of run `run` of an experiment.
+pub fn run_seed(seed: u64, run: u64, purpose: u64) -> u64 {
+    // SplitMix64 finaliser over the three words.
+    let mut z = seed
+        .wrapping_add(run.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(purpose.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Closed-loop runner for one configuration (shares the simulator between runs).
+#[derive(Debug)]
+pub struct LoopRunner<'a> {
+    sim: &'a Simulator,
+    cfg: SimConfig,
+    metrics: PupilMetrics,
+    photons: Option<f64>,
+}
+
+impl<'a> LoopRunner<'a> {
+    /// Loop parameters (gain, leakage, iterations, stroke, wind, r0...) come from `cfg`; the
+    /// optics from `sim` (whose sensor fields must equal `cfg`'s). `photons = None`: noiseless.
+    pub fn new(sim: &'a Simulator, cfg: &SimConfig, photons: Option<f64>) -> Result<Self> {
+        cfg.validate()?;
+        let s = sim.config();
+        if s.pupil_pixels != cfg.pupil_pixels
+            || s.output_pixels != cfg.output_pixels
+            || s.diameter_m != cfg.diameter_m
+            || s.actuators_across != cfg.actuators_across
+        {
+            return Err(Error::config(
+                "config",
+                "the loop config and the simulator describe different systems",
+            ));
+        }
+        if let Some(p) = photons {
+            if !(p.is_finite() && p > 0.0) {
+                return Err(Error::value("photons", format!("must be > 0, got {p}")));
+            }
+        }
+        let amp: Vec<f32> = sim.pupil_mask().iter().map(|&b| b as u8 as f32).collect();
+        Ok(LoopRunner {
+            sim,
+            cfg: cfg.clone(),
+            metrics: PupilMetrics::new(&amp),
+            photons,
+        })
+    }
+
+    /// Run `cfg.iterations` steps of run number `run` of the experiment seeded by `seed`.
+    pub fn run(&self, recon: &mut dyn Reconstructor, seed: u64, run: u64) -> Result<LoopTrace> {
+        let mut atm = Atmosphere::new(&self.cfg, run_seed(seed, run, 1))?;
+        self.run_with(&mut atm, recon, seed, run)
+    }
+
+    /// As [`run`](Self::run) with a given atmosphere (advanced in place).
+    pub fn run_with(
+        &self,
+        atm: &mut Atmosphere,
+        recon: &mut dyn Reconstructor,
+        seed: u64,
+        run: u64,
+    ) -> Result<LoopTrace> {
+        let sim = self.sim;
+        let n = sim.pupil_pixels();
+        let na = sim.num_actuators();
+        let iters = self.cfg.iterations;
+        let dt = self.cfg.dt_s();
+        let (gain, leak) = (self.cfg.gain as f32, self.cfg.leakage as f32);
+        let stroke = self.cfg.stroke_limit_rad as f32;
+        let mut ws = sim.workspace();
+        let mut rng = stream_rng(run_seed(seed, run, 2), 0);
+        let mut atm_phase = vec![0f32; n * n];
+        let mut dm_phase = vec![0f32; n * n];
+        let mut map = vec![0f32; sim.map_len()];
+        let mut vector = vec![0f32; sim.num_measurements()];
+        let mut c = vec![0f32; na];
+        let mut c_hat = vec![0f32; na];
+        let mut trace = LoopTrace {
+            strehl: Vec::with_capacity(iters),
+            residual_rms: Vec::with_capacity(iters),
+            clipped: 0,
+        };
+        for k in 0..iters {
+            atm.phase_into(&mut atm_phase)?;
+            sim.dm().phase_into(&c, &mut dm_phase)?;
+            for (r, a) in dm_phase.iter_mut().zip(&atm_phase) {
+                *r = a - *r;
+            }
+            let residual = &dm_phase;
+            trace.strehl.push(self.metrics.strehl(residual) as f32);
+            trace.residual_rms.push(self.metrics.rms(residual) as f32);
+            sim.measure_phase_into(residual, self.photons, Some(&mut rng), &mut ws, &mut map)?;
+            sim.map_to_vector(&map, &mut vector)?;
+            let input = LoopInput {
+                map: &map,
+                vector: &vector,
+                residual_phase: residual,
+            };
+            recon.reconstruct(&input, &mut c_hat)?;
+            if let Some(bad) = c_hat.iter().position(|v| !v.is_finite()) {
+                return Err(Error::value(
+                    "reconstructor",
+                    format!("returned a non-finite coefficient (index {bad}) at step {k}"),
+                ));
+            }
+            for (ci, &h) in c.iter_mut().zip(&c_hat) {
+                let v = (1.0 - leak) * *ci + gain * h;
+                *ci = if v > stroke {
+                    trace.clipped += 1;
+                    stroke
+                } else if v < -stroke {
+                    trace.clipped += 1;
+                    -stroke
+                } else {
+                    v
+                };
+            }
+            atm.step(dt)?;
+        }
+        Ok(trace)
+    }
+
+    /// Runs `first_run .. first_run + runs` in parallel (one reconstructor per task from
+    /// `make`); results in run order, independent of the thread count.
+    pub fn run_many<F>(
+        &self,
+        make: F,
+        seed: u64,
+        first_run: u64,
+        runs: usize,
+    ) -> Result<Vec<LoopTrace>>
+    where
+        F: Fn() -> Result<Box<dyn Reconstructor>> + Sync,
+    {
+        (0..runs as u64)
+            .into_par_iter()
+            .map(|r| {
+                let mut rec = make()?;
+                self.run(rec.as_mut(), seed, first_run + r)
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> SimConfig {
+        SimConfig {
+            pupil_pixels: 64,
+            output_pixels: 16,
+            actuators_across: 8,
+            filter_halfwidth_lod: 16.0,
+            iterations: 60,
+            r0_m: 0.2,
+            wind_ms: 10.0,
+            ..SimConfig::default()
+        }
+    }
+
+    /// A reconstructor that returns zero: the loop is open and the DM stays flat.
+    struct Zero;
+    impl Reconstructor for Zero {
+        fn reconstruct(&mut self, _: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
+            out.fill(0.0);
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn open_loop_strehl_is_that_of_the_atmosphere() {
+        let cfg = small();
+        let sim = Simulator::new(&cfg).unwrap();
+        let runner = LoopRunner::new(&sim, &cfg, None).unwrap();
+        let t = runner.run(&mut Zero, 3, 0).unwrap();
+        let mut atm = Atmosphere::new(&cfg, run_seed(3, 0, 1)).unwrap();
+        let mut ph = vec![0f32; 64 * 64];
+        let amp: Vec<f32> = sim.pupil_mask().iter().map(|&b| b as u8 as f32).collect();
+        let m = PupilMetrics::new(&amp);
+        for k in 0..cfg.iterations {
+            atm.phase_into(&mut ph).unwrap();
+            assert!((t.strehl[k] as f64 - m.strehl(&ph)).abs() < 1e-6);
+            atm.step(cfg.dt_s()).unwrap();
+        }
+    }
+
+    #[test]
+    fn oracle_loop_reaches_fitting_error() {
+        // Static turbulence, no leakage: the integrator converges to the DM fit of the screen.
+        let cfg = SimConfig {
+            wind_ms: 0.0,
+            leakage: 0.0,
+            iterations: 80,
+            ..small()
+        };
+        let sim = Simulator::new(&cfg).unwrap();
+        let runner = LoopRunner::new(&sim, &cfg, None).unwrap();
+        let mut oracle = OracleReconstructor::new(&sim).unwrap();
+        let t = runner.run(&mut oracle, 11, 0).unwrap();
+        // Fitting error: the screen minus its least-squares DM fit.
+        let atm = Atmosphere::new(&cfg, run_seed(11, 0, 1)).unwrap();
+        let mut ph = vec![0f32; 64 * 64];
+        atm.phase_into(&mut ph).unwrap();
+        let mut c = vec![0f32; sim.num_actuators()];
+        oracle.fit(&ph, &mut c).unwrap();
+        let mut fitted = vec![0f32; 64 * 64];
+        sim.dm().phase_into(&c, &mut fitted).unwrap();
+        let res: Vec<f32> = ph.iter().zip(&fitted).map(|(a, b)| a - b).collect();
+        let amp: Vec<f32> = sim.pupil_mask().iter().map(|&b| b as u8 as f32).collect();
+        let s_fit = PupilMetrics::new(&amp).strehl(&res);
+        let s_end = *t.strehl.last().unwrap() as f64;
+        assert!(t.strehl[0] < 0.2, "uncorrected Strehl {}", t.strehl[0]);
+        assert!(
+            (s_end - s_fit).abs() < 0.01,
+            "loop {s_end} vs fitting {s_fit}"
+        );
+    }
+
+    #[test]
+    fn runs_are_deterministic_and_distinct() {
+        let cfg = SimConfig {
+            iterations: 20,
+            ..small()
+        };
+        let sim = Simulator::new(&cfg).unwrap();
+        let runner = LoopRunner::new(&sim, &cfg, Some(1e5)).unwrap();
+        let make =
+            || -> Result<Box<dyn Reconstructor>> { Ok(Box::new(OracleReconstructor::new(&sim)?)) };
+        let a = runner.run_many(make, 5, 0, 3).unwrap();
+        let b = runner.run_many(make, 5, 0, 3).unwrap();
+        let c = runner.run_many(make, 5, 1, 1).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.strehl, y.strehl);
+        }
+        assert_eq!(a[1].strehl, c[0].strehl);
+        assert_ne!(a[0].strehl, a[1].strehl);
+    }
+
+    #[test]
+    fn nan_from_reconstructor_stops_the_run() {
+        struct Bad;
+        impl Reconstructor for Bad {
+            fn reconstruct(&mut self, _: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
+                out.fill(f32::NAN);
+                Ok(())
+            }
+        }
+        let cfg = small();
+        let sim = Simulator::new(&cfg).unwrap();
+        let runner = LoopRunner::new(&sim, &cfg, None).unwrap();
+        let e = runner.run(&mut Bad, 0, 0).unwrap_err().to_string();
+        assert!(e.contains("non-finite"), "{e}");
+    }
+
+    #[test]
+    fn clipping_is_counted() {
+        struct Big;
+        impl Reconstructor for Big {
+            fn reconstruct(&mut self, _: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
+                out.fill(100.0);
+                Ok(())
+            }
+        }
+        let cfg = SimConfig {
+            iterations: 5,
+            stroke_limit_rad: 1.0,
+            ..small()
+        };
+        let sim = Simulator::new(&cfg).unwrap();
+        let runner = LoopRunner::new(&sim, &cfg, None).unwrap();
+        let t = runner.run(&mut Big, 0, 0).unwrap();
+        assert_eq!(t.clipped, 5 * sim.num_actuators() as u64);
+    }
+}

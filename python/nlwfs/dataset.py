@@ -1,0 +1,934 @@
+"""Training sets for the CNN reconstructor: random DM shapes and their noisy g-ODWFS measurements.
+
+Landman & Haffert 2020 (section 3.2) calibrate the CNN on 80,000 simulated pairs split 80/20 into
+training and validation. For sample ``i`` of a set made with ``seed``:
+
+- a standard deviation ``sigma_i`` is drawn log-uniform in ``rms_range`` (0.003 to 5 rad);
+- every actuator coefficient is drawn from N(0, sigma_i^2) (``coefficients``, float32 ``(M,)``);
+- the measurement ``(2, m, m)`` float32 is ``Simulator.measure_batch`` of those coefficients with
+  the configured photon noise, noise stream ``i`` of ``seed``.
+
+:func:`random_coefficients` is the one place where ``sigma_i`` and the coefficients are drawn. It
+seeds a generator per sample from ``SeedSequence([seed, i])``, so a sample depends on
+``(seed, i)`` only: any chunk size, any number of workers, and any interruption plus ``resume``
+give byte-identical arrays.
+
+Storage: a zarr (format 3) group, one directory::
+
+    zarr.json          attributes["nlwfs_dataset"]: config JSON, config hash, seed, version, ...
+    measurements/      float32 (N, 2, m, m)
+    coefficients/      float32 (N, M)
+    sigma/             float64 (N,)
+    train_indices/     int64, sorted;  val_indices/  int64, sorted (seeded 80/20 permutation)
+    chunks_done/       int64 (num_chunks,): the completion markers, one file per chunk
+
+Why zarr rather than HDF5: a zarr array is a directory of independent files, so worker threads,
+processes or machines (Ray, Dask) write disjoint chunks with no lock and no single writer, and an
+interrupted write can damage only the chunk being written. HDF5 needs one writer (or MPI-IO) per
+file and a process killed during a write can leave the whole file unreadable. Readers (a
+PyTorch ``Dataset``) open the arrays lazily and read only the chunks that an index touches.
+
+Layout: work is split into *chunks* of ``chunk_size`` samples (the unit of a task, of resume and
+of the completion marker). Each chunk of each array is one zarr *shard* file, written only by the
+task of that chunk. Inside a shard, samples are stored in small inner chunks (about 256 KiB) so
+that random access, as a shuffled ``DataLoader`` does, decodes little more than it reads (a
+single random sample costs about 1 ms; for training, read sorted index batches or load the
+arrays into memory, 2.6 GB for the paper's set). Both measurements and coefficients use
+Blosc-LZ4 with byte shuffle (about 800 MiB/s on one core): paper-size measurements shrink to
+about 80% (the zeros outside the valid pixels). Storing (codec, zarr, fsync) takes about 0.5 s
+per 2,000 paper samples, uncompressed or LZ4 alike, against 6 to 9 s of simulation on 2 cores.
+Zstd level 3 would reach about 53% for 1.5 to 2.5 times the storing time and slower reads
+(``benchmarks/dataset_throughput.py`` measures each codec).
+
+Completion: a chunk task draws, simulates, writes its shard files (zarr writes each through a
+temporary file and a rename), fsyncs them, and only then writes its marker atomically
+(temporary file, fsync, ``os.replace``, fsync of the directory). The marker of chunk ``k`` is
+chunk ``k`` of the ``chunks_done`` array (8 bytes, uncompressed), so the store stays a plain
+zarr hierarchy. It holds the store's random ``store_token``, so a straggler from a deleted
+store cannot mark a chunk of its replacement, and a missing, empty or foreign marker means "not
+done". A full disk, a crash or a ``SIGKILL`` therefore never leaves a marker on a chunk that is
+not fully on disk; ``resume`` redoes exactly the chunks without a valid marker.
+
+Distributed use: :func:`create` writes the metadata once; :func:`generate_chunk` ``(path, k)``
+is a plain, idempotent function that reads everything else from the store, so an engine can map
+it over :func:`missing_chunks` ``(path)``. Locally, :func:`generate` runs the chunks on a thread
+pool: ``Simulator.measure_batch`` already uses every core with the GIL released, and two chunks
+in flight overlap one chunk's drawing and writing with the other's simulation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import datetime as _dt
+import json
+import math
+import os
+import shutil
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .config import Config
+
+__all__ = [
+    "DEFAULT_RMS_RANGE",
+    "VAL_FRACTION",
+    "Dataset",
+    "LazyArray",
+    "add_cli",
+    "create",
+    "generate",
+    "generate_chunk",
+    "missing_chunks",
+    "open",
+    "random_coefficients",
+    "split_indices",
+]
+
+FORMAT = "nlwfs.dataset"
+FORMAT_VERSION = 1
+DEFAULT_RMS_RANGE: tuple[float, float] = (0.003, 5.0)
+VAL_FRACTION = 0.2
+_ATTR = "nlwfs_dataset"
+_DONE = "chunks_done"  # int64 array, one zarr chunk (one file) per chunk: the marker
+_ARRAYS = ("measurements", "coefficients", "sigma")
+_SPLIT_KEY = (0x5B117,)  # SeedSequence spawn key of the train/validation permutation
+_INNER_BYTES = 256 * 1024  # target size of an inner (read) chunk
+_MAX_CHUNK_BYTES = 256 * 1024 * 1024  # a chunk's measurements in memory
+_MAX_IN_FLIGHT_BYTES = 256 * 1024 * 1024  # all workers' chunks (RSS is about 3x this + 100 MB)
+_MAX_SEED = 2**32 - 1  # (seed, i) -> SeedSequence entropy stays one-to-one
+
+
+# -- per-sample draws ---------------------------------------------------------------------------
+def _check_seed(seed: Any) -> int:
+    if (
+        isinstance(seed, bool)
+        or not isinstance(seed, int | np.integer)
+        or not 0 <= seed <= _MAX_SEED
+    ):
+        raise ValueError(f"`seed` must be an integer in [0, 2**32 - 1], got {seed!r}")
+    return int(seed)
+
+
+def _check_chunk_size(chunk_size: Any) -> int:
+    if (
+        isinstance(chunk_size, bool)
+        or not isinstance(chunk_size, int | np.integer)
+        or chunk_size < 1
+    ):
+        raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}")
+    return int(chunk_size)
+
+
+def _check_rms_range(rms_range: Any) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in rms_range)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"`rms_range` must be a pair (low, high) in rad, got {rms_range!r}"
+        ) from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise ValueError(f"`rms_range` must satisfy 0 < low <= high (finite), got {rms_range!r}")
+    return lo, hi
+
+
+def random_coefficients(
+    n_act: int,
+    indices: ArrayLike,
+    seed: int,
+    rms_range: Sequence[float] = DEFAULT_RMS_RANGE,
+) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    """The random DM shapes of samples ``indices``: ``(sigma (K,) float64, coeffs (K, n_act)
+    float32)``.
+
+    Sample ``i`` uses its own generator, ``PCG64(SeedSequence([seed, i]))``: first one uniform
+    ``u`` gives ``sigma = exp(log(lo) + u (log(hi) - log(lo)))`` (log-uniform on ``rms_range``),
+    then ``n_act`` standard normals times ``sigma`` give the coefficients (rad). The result for
+    ``i`` does not depend on which other indices are asked for. Training sets
+    (:func:`generate`) and evaluation sets draw through this function only.
+    """
+    if isinstance(n_act, bool) or not isinstance(n_act, int | np.integer) or n_act < 1:
+        raise ValueError(f"`n_act` must be a positive integer, got {n_act!r}")
+    seed = _check_seed(seed)
+    lo, hi = _check_rms_range(rms_range)
+    idx = np.asarray(indices)
+    if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+        raise ValueError(f"`indices` must be a 1-D integer array, got shape {idx.shape}")
+    if idx.size and idx.min() < 0:
+        raise ValueError("`indices` must be non-negative")
+    log_lo, log_span = math.log(lo), math.log(hi) - math.log(lo)
+    sigma = np.empty(idx.size, np.float64)
+    coeffs = np.empty((idx.size, int(n_act)), np.float32)
+    for k, i in enumerate(idx.tolist()):
+        g = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, i])))
+        s = math.exp(log_lo + g.random() * log_span)
+        sigma[k] = s
+        coeffs[k] = g.standard_normal(int(n_act)) * s
+    return sigma, coeffs
+
+
+def split_indices(
+    n_samples: int, seed: int, val_fraction: float = VAL_FRACTION
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The deterministic train/validation split: ``(train, val)``, sorted, disjoint, covering
+    ``range(n_samples)``, with ``round(val_fraction * n_samples)`` validation samples taken by a
+    permutation seeded from ``SeedSequence(seed, spawn_key=...)``, a stream no sample uses."""
+    if isinstance(n_samples, bool) or not isinstance(n_samples, int | np.integer) or n_samples < 1:
+        raise ValueError(f"`n_samples` must be a positive integer, got {n_samples!r}")
+    seed = _check_seed(seed)
+    if not 0 <= val_fraction < 1:
+        raise ValueError(f"`val_fraction` must be in [0, 1), got {val_fraction!r}")
+    n_val = int(round(val_fraction * n_samples))
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=_SPLIT_KEY)))
+    perm = rng.permutation(int(n_samples))
+    return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
+
+
+# -- store metadata -----------------------------------------------------------------------------
+def _read_meta(path: Path) -> dict[str, Any] | None:
+    """The dataset attributes of the store at ``path``, or None if it is not an nlwfs dataset."""
+    try:
+        with (path / "zarr.json").open("rb") as f:
+            doc = json.load(f)
+    except (OSError, ValueError):
+        return None
+    meta = doc.get("attributes", {}).get(_ATTR) if isinstance(doc, dict) else None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        return None
+    return meta
+
+
+def _meta_or_raise(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise FileNotFoundError(f"no dataset at {str(path)!r}")
+    meta = _read_meta(path)
+    if meta is None:
+        raise ValueError(f"{str(path)!r} is not an nlwfs dataset (no {_ATTR!r} in zarr.json)")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"dataset {str(path)!r} has format version {meta.get('format_version')}, this nlwfs "
+            f"reads version {FORMAT_VERSION}; regenerate it with --overwrite"
+        )
+    return meta
+
+
+def _auto_chunk_size(config: Config) -> int:
+    """Samples per chunk: about 16 MiB of measurements, a power of two in [64, 4096]."""
+    per_sample = 2 * config.output_pixels**2 * 4
+    n = max(1, (16 * 1024 * 1024) // per_sample)
+    return int(min(4096, max(64, 2 ** int(math.log2(n)))))
+
+
+def _inner(chunk_size: int, bytes_per_sample: int) -> int:
+    """The largest divisor of ``chunk_size`` whose inner chunk stays under ``_INNER_BYTES``."""
+    target = max(1, _INNER_BYTES // bytes_per_sample)
+    for d in range(min(target, chunk_size), 0, -1):
+        if chunk_size % d == 0:
+            return d
+    return 1
+
+
+def _identity(meta: dict[str, Any]) -> dict[str, Any]:
+    """What must agree for a store to be resumed."""
+    keys = ("format_version", "config_hash", "seed", "rms_range", "n_samples", "chunk_size")
+    return {k: meta.get(k) for k in keys} | {"nlwfs_version": meta.get("nlwfs_version")}
+
+
+def _num_actuators(config: Config) -> int:
+    from .simulator import Simulator
+
+    return Simulator(config).num_actuators
+
+
+def _fsync_path(p: Path) -> None:
+    fd = os.open(p, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(root: Path) -> None:
+    """fsync every file and directory under ``root`` (a file or a directory), then ``root``."""
+    if root.is_dir():
+        for dirpath, _dirs, files in os.walk(root, topdown=False):
+            for name in files:
+                _fsync_path(Path(dirpath) / name)
+            _fsync_path(Path(dirpath))
+    elif root.exists():
+        _fsync_path(root)
+
+
+def create(
+    config: Config,
+    n_samples: int,
+    path: str | os.PathLike[str],
+    seed: int = 0,
+    rms_range: Sequence[float] = DEFAULT_RMS_RANGE,
+    chunk_size: int | None = None,
+) -> dict[str, Any]:
+    """Create an empty dataset store at ``path`` (which must not exist, or be an empty
+    directory) and return its metadata. The store is built beside ``path`` and renamed into
+    place, so ``path`` is either absent or a complete store. :func:`generate` calls this."""
+    import zarr
+    from zarr.codecs import BloscCodec
+
+    from . import __version__
+
+    if not isinstance(config, Config):
+        raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, int | np.integer) or n_samples < 1:
+        raise ValueError(f"`n_samples` must be a positive integer, got {n_samples!r}")
+    n_samples = int(n_samples)
+    seed = _check_seed(seed)
+    lo, hi = _check_rms_range(rms_range)
+    m = config.output_pixels
+    map_bytes = 2 * m * m * 4
+    chunk_size = _auto_chunk_size(config) if chunk_size is None else _check_chunk_size(chunk_size)
+    if chunk_size * map_bytes > _MAX_CHUNK_BYTES:
+        raise ValueError(
+            f"`chunk_size` {chunk_size} holds {chunk_size * map_bytes / 2**20:.0f} MiB of "
+            f"measurements; the limit is {_MAX_CHUNK_BYTES // 2**20} MiB "
+            f"(at most {_MAX_CHUNK_BYTES // map_bytes} samples for this config)"
+        )
+    n_act = _num_actuators(config)
+    train, val = split_indices(n_samples, seed)
+    meta: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": config.to_json(),
+        "config_hash": config.hash(),
+        "sensor_hash": config.sensor_hash(),
+        "seed": seed,
+        "rms_range": [lo, hi],
+        "n_samples": n_samples,
+        "chunk_size": chunk_size,
+        "num_chunks": -(-n_samples // chunk_size),
+        "num_actuators": n_act,
+        "photons": config.photons,
+        "val_fraction": VAL_FRACTION,
+        "n_train": int(train.size),
+        "n_val": int(val.size),
+        "nlwfs_version": __version__,
+        "store_token": int.from_bytes(os.urandom(8), "little") >> 1 | 1,
+        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "sampling": (
+            "sample i: PCG64(SeedSequence([seed, i])): u = random(); sigma = exp(log lo + u "
+            "(log hi - log lo)); coefficients = sigma * standard_normal(num_actuators) as "
+            "float32; measurements = Simulator.measure_batch(coefficients, photons, seed, "
+            "first_index=i)"
+        ),
+    }
+    path = Path(path)
+    if path.exists() and not (path.is_dir() and not any(path.iterdir())):
+        raise FileExistsError(f"{str(path)!r} already exists")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.creating-{uuid.uuid4().hex[:8]}")
+    try:
+        group = zarr.open_group(tmp, mode="w-", zarr_format=3)
+        group.attrs[_ATTR] = meta
+        codec = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+        key_enc = {"name": "default", "separator": "/"}
+        for name, shape, dtype in (
+            ("measurements", (n_samples, 2, m, m), "float32"),
+            ("coefficients", (n_samples, n_act), "float32"),
+        ):
+            per_sample = int(np.prod(shape[1:])) * 4
+            inner = _inner(chunk_size, per_sample)
+            group.create_array(
+                name,
+                shape=shape,
+                dtype=dtype,
+                chunks=(inner, *shape[1:]),
+                shards=(chunk_size, *shape[1:]),
+                compressors=codec,
+                fill_value=0.0,
+                chunk_key_encoding=key_enc,
+            )
+        group.create_array(
+            "sigma",
+            shape=(n_samples,),
+            dtype="float64",
+            chunks=(chunk_size,),
+            compressors=None,
+            fill_value=0.0,
+            chunk_key_encoding=key_enc,
+        )
+        for name, idx in (("train_indices", train), ("val_indices", val)):
+            a = group.create_array(
+                name,
+                shape=idx.shape,
+                dtype="int64",
+                chunks=(max(1, idx.size),),
+                compressors=codec,
+                fill_value=0,
+                chunk_key_encoding=key_enc,
+            )
+            if idx.size:
+                a[:] = idx
+        group.create_array(
+            _DONE,
+            shape=(meta["num_chunks"],),
+            dtype="<i8",
+            chunks=(1,),
+            compressors=None,
+            fill_value=0,
+            chunk_key_encoding=key_enc,
+        )
+        _fsync_tree(tmp)
+        os.replace(tmp, path)  # also replaces an empty directory
+        _fsync_path(path.parent)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return meta
+
+
+# -- chunk tasks --------------------------------------------------------------------------------
+def _marker(path: Path, k: int) -> Path:
+    return path / _DONE / "c" / str(k)
+
+
+def _is_done(path: Path, k: int, token: int) -> bool:
+    try:
+        b = _marker(path, k).read_bytes()
+    except OSError:
+        return False
+    return len(b) == 8 and int.from_bytes(b, "little") == token
+
+
+def missing_chunks(path: str | os.PathLike[str]) -> list[int]:
+    """Indices of the chunks of the store at ``path`` that have no valid completion marker."""
+    p = Path(path)
+    meta = _meta_or_raise(p)
+    return [k for k in range(meta["num_chunks"]) if not _is_done(p, k, meta["store_token"])]
+
+
+_sim_cache: dict[str, Any] = {}
+_sim_lock = threading.Lock()
+
+
+def _simulator(config_json: str) -> Any:
+    from .simulator import Simulator
+
+    with _sim_lock:
+        sim = _sim_cache.get(config_json)
+        if sim is None:
+            sim = Simulator(Config.from_json(config_json))
+            _sim_cache.clear()
+            _sim_cache[config_json] = sim
+        return sim
+
+
+def _write_chunk_data(path: Path, start: int, sigma: Any, coeffs: Any, meas: Any) -> None:
+    import zarr
+
+    for name, data in (("sigma", sigma), ("coefficients", coeffs), ("measurements", meas)):
+        arr = zarr.open_array(path / name, mode="r+").with_config({"write_empty_chunks": True})
+        arr[start : start + len(data)] = data
+
+
+def generate_chunk(path: str | os.PathLike[str], chunk_index: int, force: bool = False) -> int:
+    """Compute and write chunk ``chunk_index`` of the store at ``path``; return the number of
+    samples written (0 when the chunk was already complete and ``force`` is false).
+
+    Everything (config, seed, sizes) comes from the store, so this is a plain idempotent task
+    for any executor: running it twice, or concurrently with itself, writes the same bytes."""
+    p = Path(path)
+    meta = _meta_or_raise(p)
+    n_chunks = meta["num_chunks"]
+    if isinstance(chunk_index, bool) or not isinstance(chunk_index, int | np.integer):
+        raise ValueError(f"`chunk_index` must be an integer, got {chunk_index!r}")
+    k = int(chunk_index)
+    if not 0 <= k < n_chunks:
+        raise ValueError(f"`chunk_index` {k} is out of range: the store has {n_chunks} chunks")
+    token = meta["store_token"]
+    marker = _marker(p, k)
+    if _is_done(p, k, token):
+        if not force:
+            return 0
+        marker.unlink()
+        _fsync_path(marker.parent)
+    cs, n = meta["chunk_size"], meta["n_samples"]
+    start, stop = k * cs, min(n, (k + 1) * cs)
+    sim = _simulator(meta["config"])
+    if sim.num_actuators != meta["num_actuators"]:
+        raise ValueError(
+            f"this nlwfs build gives {sim.num_actuators} actuators for the stored config, the "
+            f"store was made with {meta['num_actuators']}"
+        )
+    sigma, coeffs = random_coefficients(
+        sim.num_actuators, np.arange(start, stop), meta["seed"], meta["rms_range"]
+    )
+    meas = sim.measure_batch(coeffs, photons=meta["photons"], seed=meta["seed"], first_index=start)
+    _write_chunk_data(p, start, sigma, coeffs, meas)
+    for name in _ARRAYS:  # the chunk's shard files (or chunk file, for sigma) and their dirs
+        _fsync_tree(p / name / "c" / str(k))
+        _fsync_path(p / name / "c")
+        _fsync_path(p / name)
+    # The marker: zarr chunk k of `chunks_done` (bytes codec, little-endian int64, 8 bytes).
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    tmp = marker.with_name(f".{marker.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with tmp.open("wb") as f:
+            f.write(int(token).to_bytes(8, "little"))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, marker)
+    finally:
+        tmp.unlink(missing_ok=True)
+    _fsync_path(marker.parent)
+    _fsync_path(marker.parent.parent)
+    return stop - start
+
+
+# -- generation driver --------------------------------------------------------------------------
+def _prepare(
+    config: Config,
+    n_samples: int,
+    path: Path,
+    seed: int,
+    rms_range: Sequence[float],
+    chunk_size: int | None,
+    resume: bool,
+    overwrite: bool,
+) -> dict[str, Any]:
+    """Create the store, or check that the existing one may be resumed; return its metadata."""
+    if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+        return create(config, n_samples, path, seed, rms_range, chunk_size)
+    meta = _read_meta(path)
+    if meta is None:
+        raise FileExistsError(
+            f"{str(path)!r} exists and is not an nlwfs dataset; refusing to write into or delete "
+            "it (choose another path or remove it yourself)"
+        )
+    if overwrite:
+        shutil.rmtree(path)
+        return create(config, n_samples, path, seed, rms_range, chunk_size)
+    from . import __version__
+
+    wanted = {
+        "format_version": FORMAT_VERSION,
+        "config_hash": config.hash(),
+        "seed": _check_seed(seed),
+        "rms_range": list(_check_rms_range(rms_range)),
+        "n_samples": n_samples,
+        "chunk_size": meta.get("chunk_size") if chunk_size is None else chunk_size,
+        "nlwfs_version": __version__,
+    }
+    have = _identity(meta)
+    diffs = [
+        f"{k}: store has {have[k]!r}, requested {wanted[k]!r}"
+        for k in wanted
+        if have[k] != wanted[k]
+    ]
+    if diffs:
+        raise ValueError(
+            f"dataset {str(path)!r} was made with different settings ("
+            + "; ".join(diffs)
+            + "); pass overwrite=True (--overwrite) to replace it, or use another path"
+        )
+    if not resume:
+        done = meta["num_chunks"] - len(missing_chunks(path))
+        raise FileExistsError(
+            f"dataset {str(path)!r} already exists ({done} of {meta['num_chunks']} chunks "
+            "complete); pass resume=True (--resume) to finish it or overwrite=True (--overwrite) "
+            "to replace it"
+        )
+    # Temporary files of writes that were killed (zarr writes `<key>.<hex>.partial`, then
+    # renames). Resuming means the earlier run is over, so they belong to no live writer.
+    for name in _ARRAYS:
+        for tmp in (path / name).rglob("*.partial"):
+            tmp.unlink(missing_ok=True)
+    for tmp in (path / _DONE / "c").glob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+    return meta
+
+
+def generate(
+    config: Config,
+    n_samples: int,
+    path: str | os.PathLike[str],
+    seed: int = 0,
+    rms_range: Sequence[float] = DEFAULT_RMS_RANGE,
+    workers: int | None = None,
+    chunk_size: int | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    executor: str = "thread",
+) -> Dataset:
+    """Generate ``n_samples`` (coefficients, measurement) pairs of ``config`` into the zarr store
+    at ``path`` and return it opened (:func:`open`).
+
+    ``workers``: chunks in flight (default 2; each ``measure_batch`` already uses every core).
+    ``executor``: ``"thread"`` (default) or ``"process"`` (one process per worker).
+    ``chunk_size``: samples per chunk (default: about 16 MiB of measurements).
+    ``resume``: finish an interrupted store made with the same settings, redoing only the chunks
+    without a completion marker. ``overwrite``: replace an existing nlwfs dataset. An existing
+    store with other settings (config, seed, size, ...) is refused without ``overwrite``.
+    Memory: about ``workers x 3 x`` one chunk's measurements (``progress`` shows a tqdm bar).
+    """
+    return _generate(
+        config,
+        n_samples,
+        path,
+        seed,
+        rms_range,
+        workers,
+        chunk_size,
+        resume,
+        overwrite,
+        progress,
+        executor,
+    )[0]
+
+
+def _generate(
+    config: Config,
+    n_samples: int,
+    path: str | os.PathLike[str],
+    seed: int,
+    rms_range: Sequence[float],
+    workers: int | None,
+    chunk_size: int | None,
+    resume: bool,
+    overwrite: bool,
+    progress: bool,
+    executor: str,
+) -> tuple[Dataset, int]:
+    """:func:`generate`, also returning the number of samples simulated by this call."""
+    if not isinstance(config, Config):
+        raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, int | np.integer) or n_samples < 1:
+        raise ValueError(f"`n_samples` must be a positive integer, got {n_samples!r}")
+    if workers is None:
+        workers = 2
+    if (
+        isinstance(workers, bool)
+        or not isinstance(workers, int | np.integer)
+        or not 1 <= workers <= 64
+    ):
+        raise ValueError(f"`workers` must be an integer in [1, 64], got {workers!r}")
+    if executor not in ("thread", "process"):
+        raise ValueError(f"`executor` must be 'thread' or 'process', got {executor!r}")
+    p = Path(path)
+    if chunk_size is not None:
+        chunk_size = _check_chunk_size(chunk_size)
+    cs = chunk_size or (_read_meta(p) or {}).get("chunk_size") or _auto_chunk_size(config)
+    in_flight = min(int(workers), -(-int(n_samples) // cs)) * cs * 2 * config.output_pixels**2 * 4
+    if in_flight > _MAX_IN_FLIGHT_BYTES:
+        raise ValueError(
+            f"{workers} workers x chunks of {cs} samples would keep {in_flight / 2**20:.0f} MiB "
+            f"of measurements in flight (limit {_MAX_IN_FLIGHT_BYTES // 2**20} MiB, to bound "
+            "memory); use fewer workers or a smaller chunk_size"
+        )
+    meta = _prepare(config, int(n_samples), p, seed, rms_range, chunk_size, resume, overwrite)
+    todo = missing_chunks(p)
+    cs, n = meta["chunk_size"], meta["n_samples"]
+    sizes = {k: min(n, (k + 1) * cs) - k * cs for k in todo}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(
+            total=n,
+            initial=n - sum(sizes.values()),
+            unit="sample",
+            desc=f"dataset {p.name}",
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
+    try:
+        _run_chunks(
+            p, todo, int(workers), executor, lambda k: bar.update(sizes[k]) if bar else None
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    return open(p), sum(sizes.values())
+
+
+def _process_init() -> None:
+    # One rayon thread per process: the pool, not rayon, spreads the work over the cores.
+    os.environ.setdefault("RAYON_NUM_THREADS", "1")
+
+
+def _run_chunks(
+    path: Path, todo: Iterable[int], workers: int, executor: str, done: Callable[[int], Any]
+) -> None:
+    todo = list(todo)
+    if not todo:
+        return
+    if workers == 1 and executor == "thread":
+        for k in todo:
+            generate_chunk(path, k)
+            done(k)
+        return
+    if executor == "process":
+        import multiprocessing as mp
+
+        pool: cf.Executor = cf.ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_process_init
+        )
+    else:
+        pool = cf.ThreadPoolExecutor(workers, thread_name_prefix="nlwfs-dataset")
+    with pool:
+        # Keep at most `workers` chunks submitted, so memory stays bounded for any N.
+        pending: dict[cf.Future[int], int] = {}
+        it = iter(todo)
+        try:
+            for k in it:
+                pending[pool.submit(generate_chunk, str(path), k)] = k
+                if len(pending) >= workers:
+                    break
+            while pending:
+                finished, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+                for f in finished:
+                    k = pending.pop(f)
+                    f.result()
+                    done(k)
+                    nxt = next(it, None)
+                    if nxt is not None:
+                        pending[pool.submit(generate_chunk, str(path), nxt)] = nxt
+        except BaseException:
+            for f in pending:
+                f.cancel()
+            raise
+
+
+# -- reading ------------------------------------------------------------------------------------
+class LazyArray:
+    """A read-only view of one stored array: ``a[i]``, ``a[start:stop:step]``, ``a[index_array]``
+    or ``a[bool_mask]`` read only the chunks involved and return numpy arrays. It pickles by
+    path, so it can go to ``DataLoader`` worker processes."""
+
+    def __init__(self, path: Path, name: str) -> None:
+        self._path, self._name = path, name
+        self._arr: Any = None
+        a = self._zarr
+        self.shape: tuple[int, ...] = tuple(a.shape)
+        self.dtype = np.dtype(a.dtype)
+
+    @property
+    def _zarr(self) -> Any:
+        if self._arr is None:
+            import zarr
+
+            self._arr = zarr.open_array(self._path / self._name, mode="r")
+        return self._arr
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_arr": None}
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __repr__(self) -> str:
+        return f"LazyArray({self._name!r}, shape={self.shape}, dtype={self.dtype})"
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> NDArray[Any]:
+        a = self[:]
+        return a if dtype is None else a.astype(dtype, copy=False)
+
+    def __getitem__(self, key: Any) -> Any:
+        if not isinstance(key, tuple):
+            key = (key,)
+        first, rest = (key[0], key[1:]) if key else (slice(None), ())
+        if isinstance(first, slice) or first is Ellipsis:
+            return np.asarray(self._zarr[key])
+        if isinstance(first, int | np.integer) and not isinstance(first, bool):
+            n = self.shape[0]
+            i = int(first)
+            if not -n <= i < n:
+                raise IndexError(f"index {i} is out of bounds for length {n}")
+            return np.asarray(self._zarr[(i % n, *rest)])
+        idx = np.asarray(first)
+        n = self.shape[0]
+        if idx.dtype == bool:
+            if idx.shape != (n,):
+                raise IndexError(f"boolean index must have shape ({n},), got {idx.shape}")
+            idx = np.flatnonzero(idx)
+        if idx.dtype.kind not in "iu" or idx.ndim != 1:
+            raise IndexError(f"unsupported index {first!r}: use an int, a slice or a 1-D array")
+        if idx.size and (idx.min() < -n or idx.max() >= n):
+            raise IndexError(f"index out of bounds for length {n}")
+        idx = idx % n if idx.size else idx.astype(np.int64)
+        uniq, inverse = np.unique(idx, return_inverse=True)
+        if uniq.size == 0:
+            out = np.empty((0, *self.shape[1:]), self.dtype)
+        else:
+            out = np.asarray(self._zarr.oindex[(uniq,)])
+        out = out[inverse]
+        return out[(slice(None), *rest)] if rest else out
+
+
+class Dataset:
+    """An opened dataset store (see :func:`open`).
+
+    ``measurements`` ``(N, 2, m, m)`` float32, ``coefficients`` ``(N, M)`` float32 and ``sigma``
+    ``(N,)`` float64 are :class:`LazyArray` views; ``train_indices`` / ``val_indices`` are numpy
+    arrays; ``metadata`` is the stored dict (``"config"`` JSON, ``"config_hash"``, ``"seed"``,
+    ``"nlwfs_version"``, ``"rms_range"``, ...); ``config`` the :class:`~nlwfs.Config`.
+    ``ds[idx]`` is ``(measurements[idx], coefficients[idx])``, so the object serves as a
+    map-style PyTorch dataset (wrap it in ``torch.utils.data.Subset(ds, ds.train_indices)``).
+    """
+
+    def __init__(self, path: Path, meta: dict[str, Any], missing: list[int]) -> None:
+        import zarr
+
+        self.path = path
+        self.metadata = meta
+        self.config = Config.from_json(meta["config"])
+        self.missing_chunks = missing
+        self.measurements = LazyArray(path, "measurements")
+        self.coefficients = LazyArray(path, "coefficients")
+        self.sigma = LazyArray(path, "sigma")
+        self.train_indices = np.asarray(zarr.open_array(path / "train_indices", mode="r")[:])
+        self.val_indices = np.asarray(zarr.open_array(path / "val_indices", mode="r")[:])
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing_chunks
+
+    @property
+    def config_hash(self) -> str:
+        return str(self.metadata["config_hash"])
+
+    def __len__(self) -> int:
+        return int(self.metadata["n_samples"])
+
+    def __getitem__(self, idx: Any) -> tuple[Any, Any]:
+        return self.measurements[idx], self.coefficients[idx]
+
+    def __repr__(self) -> str:
+        md = self.metadata
+        state = "complete" if self.complete else f"{len(self.missing_chunks)} chunks missing"
+        return (
+            f"Dataset({str(self.path)!r}: {len(self)} samples ({md['n_train']} train, "
+            f"{md['n_val']} val), config {self.config.name!r} {md['config_hash']}, seed "
+            f"{md['seed']}, {state})"
+        )
+
+
+def open(path: str | os.PathLike[str], allow_incomplete: bool = False) -> Dataset:
+    """Open a dataset store for reading. An unfinished store (chunks without a completion
+    marker, whose values would read as zeros) raises ``ValueError`` unless
+    ``allow_incomplete``."""
+    p = Path(path)
+    meta = _meta_or_raise(p)
+    missing = missing_chunks(p)
+    if missing and not allow_incomplete:
+        raise ValueError(
+            f"dataset {str(p)!r} is incomplete: {len(missing)} of {meta['num_chunks']} chunks "
+            "missing; finish it with resume=True (nlwfs dataset generate ... --resume) or pass "
+            "allow_incomplete=True"
+        )
+    return Dataset(p, meta, missing)
+
+
+# -- command line -------------------------------------------------------------------------------
+def _cmd_generate(args: argparse.Namespace, config_from_args: Callable[..., Config]) -> int:
+    cfg = config_from_args(args)
+    t0 = time.perf_counter()
+    ds, made = _generate(
+        cfg,
+        args.samples,
+        args.out,
+        seed=args.seed,
+        rms_range=tuple(args.rms_range),
+        workers=args.workers,
+        chunk_size=args.chunk_size,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+        executor=args.executor,
+    )
+    dt = time.perf_counter() - t0
+    md = ds.metadata
+    print(
+        f"{len(ds)} samples ({md['n_train']} train / {md['n_val']} val) in {args.out}; "
+        f"config {cfg.name!r} hash {md['config_hash']}, seed {md['seed']}; "
+        f"{made} generated in {dt:.1f} s ({made / max(dt, 1e-9):.0f} samples/s)"
+    )
+    return 0
+
+
+def _dir_bytes(p: Path) -> int:
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    p = Path(args.path)
+    meta = _meta_or_raise(p)
+    missing = missing_chunks(p)
+    cfg = Config.from_json(meta["config"])
+    if args.json:
+        print(json.dumps({**meta, "missing_chunks": missing}, indent=2, sort_keys=True))
+        return 0
+    m = cfg.output_pixels
+    print(f"{p}: nlwfs dataset, format {meta['format_version']}, nlwfs {meta['nlwfs_version']}")
+    print(f"  config       {cfg.name!r}, hash {meta['config_hash']}, photons {meta['photons']:g}")
+    print(f"  samples      {meta['n_samples']} ({meta['n_train']} train, {meta['n_val']} val)")
+    print(f"  measurements (N, 2, {m}, {m}) float32")
+    print(f"  coefficients (N, {meta['num_actuators']}) float32; sigma (N,) float64")
+    lo, hi = meta["rms_range"]
+    print(f"  sigma        log-uniform on [{lo:g}, {hi:g}] rad, seed {meta['seed']}")
+    done = meta["num_chunks"] - len(missing)
+    print(f"  chunks       {done} of {meta['num_chunks']} complete ({meta['chunk_size']} samples)")
+    print(f"  on disk      {_dir_bytes(p) / 2**20:.1f} MiB, created {meta['created_utc']}")
+    if missing:
+        print("  status       INCOMPLETE: finish with `nlwfs dataset generate ... --resume`")
+    return 0 if not missing else 1
+
+
+def add_cli(
+    subparsers: Any,
+    add_config_args: Callable[[argparse.ArgumentParser], None],
+    config_from_args: Callable[[argparse.Namespace], Config],
+) -> None:
+    """Register ``nlwfs dataset generate`` and ``nlwfs dataset info``."""
+    d = subparsers.add_parser("dataset", help="generate or inspect CNN training sets")
+    dsub = d.add_subparsers(dest="dataset_command", required=True)
+
+    g = dsub.add_parser(
+        "generate",
+        help="simulate (coefficients, measurement) pairs into a zarr store",
+        description="Random DM shapes (sigma log-uniform in --rms-range, coefficients ~ "
+        "N(0, sigma^2)) and their noisy measurements, 80/20 train/validation split.",
+    )
+    add_config_args(g)
+    g.add_argument("--samples", type=int, required=True, help="number of samples (paper: 80000)")
+    g.add_argument("--out", required=True, help="output store, e.g. data/paper.zarr")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--workers", type=int, default=None, help="chunks in flight (default 2)")
+    g.add_argument("--executor", choices=("thread", "process"), default="thread")
+    g.add_argument("--chunk-size", type=int, default=None, help="samples per chunk")
+    g.add_argument(
+        "--rms-range",
+        type=float,
+        nargs=2,
+        default=list(DEFAULT_RMS_RANGE),
+        metavar=("LOW", "HIGH"),
+        help="range of the per-sample coefficient RMS in rad (default 0.003 5)",
+    )
+    g.add_argument("--resume", action="store_true", help="finish an interrupted store")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.set_defaults(func=lambda a: _cmd_generate(a, config_from_args))
+
+    i = dsub.add_parser("info", help="describe a dataset store")
+    i.add_argument("path")
+    i.add_argument("--json", action="store_true", help="print the metadata as JSON")
+    i.set_defaults(func=_cmd_info)
