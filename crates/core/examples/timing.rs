@@ -72,6 +72,31 @@ fn main() {
         std::hint::black_box(acc);
     });
     println!("16k poisson   {:8.1} us", t);
+    {
+        use rustfft::{num_complex::Complex32, FftPlanner};
+        let mut pl = FftPlanner::<f32>::new();
+        let f512 = pl.plan_fft_forward(512);
+        let f128 = pl.plan_fft_inverse(128);
+        let mut buf = vec![Complex32::new(0.1, 0.2); 455 * 512];
+        let mut scr = vec![Complex32::default(); 4096];
+        println!(
+            "455 fft512    {:8.1} us",
+            time(|| f512.process_with_scratch(&mut buf, &mut scr))
+        );
+        let mut buf = vec![Complex32::new(0.1, 0.2); 654 * 128];
+        println!(
+            "654 fft128    {:8.1} us",
+            time(|| f128.process_with_scratch(&mut buf, &mut scr))
+        );
+        let wfs = sim.wfs();
+        let mut ws2 = wfs.workspace();
+        println!(
+            "stage 1       {:8.1} us",
+            time(|| {
+                wfs.focal_intensity(&ph, &mut ws2).unwrap();
+            })
+        );
+    }
     let x = vec![1.0f32; 1 << 16];
     let mut y = vec![0.0f32; 1 << 16];
     let t = time(|| {

@@ -51,14 +51,13 @@ pub fn sincos(x: f32) -> (f32, f32) {
     let z = r * r;
     let s = r + r * z * (-1.666_665_5e-1 + z * (8.332_161e-3 + z * -1.951_529_6e-4));
     let c = 1.0 - 0.5 * z + z * z * (4.166_664_6e-2 + z * (-1.388_731_6e-3 + z * 2.443_315_7e-5));
+    // Quadrant fix-up in arithmetic form (no selects), so that loops vectorise.
     let q = n as i32;
-    let (ss, cc) = if q & 1 != 0 { (c, s) } else { (s, c) };
-    let sin = if q & 2 != 0 { -ss } else { ss };
-    let cos = if (q.wrapping_add(1)) & 2 != 0 {
-        -cc
-    } else {
-        cc
-    };
+    let swap = (q & 1) as f32;
+    let ss = s + swap * (c - s);
+    let cc = c + swap * (s - c);
+    let sin = ss * (1 - (q & 2)) as f32;
+    let cos = cc * (1 - (q.wrapping_add(1) & 2)) as f32;
     (sin, cos)
 }
 

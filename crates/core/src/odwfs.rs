@@ -261,24 +261,15 @@ impl Odwfs {
             .process_with_scratch(&mut ws.rows, &mut ws.scratch);
         // Transpose the first M bins of every row into t[u][y]; rows outside the aperture and
         // the padding y >= n stay zero.
-        for u in 0..m {
-            ws.t[u * p..(u + 1) * p].fill(Complex32::default());
-        }
-        const B: usize = 16;
-        let nr = self.active_rows.len();
-        for r0 in (0..nr).step_by(B) {
-            let r1 = (r0 + B).min(nr);
-            for u0 in (0..m).step_by(B) {
-                let u1 = (u0 + B).min(m);
-                for ri in r0..r1 {
-                    let y = self.active_rows[ri];
-                    let src = &ws.rows[ri * p..];
-                    for u in u0..u1 {
-                        ws.t[u * p + y] = src[u];
-                    }
-                }
+        if self.active_rows.len() < n {
+            for u in 0..m {
+                ws.t[u * p..u * p + n].fill(Complex32::default());
             }
         }
+        for u in 0..m {
+            ws.t[u * p + n..(u + 1) * p].fill(Complex32::default());
+        }
+        transpose_rows(&ws.rows, p, &self.active_rows, m, &mut ws.t, p);
         self.fft_p.process_with_scratch(&mut ws.t, &mut ws.scratch);
         for u in 0..m {
             let wu = self.w[u];
@@ -288,17 +279,7 @@ impl Odwfs {
                 dst[v] = src[v] * (self.w[v] * wu);
             }
         }
-        for v0 in (0..m).step_by(B) {
-            let v1 = (v0 + B).min(m);
-            for u0 in (0..m).step_by(B) {
-                let u1 = (u0 + B).min(m);
-                for u in u0..u1 {
-                    for v in v0..v1 {
-                        ws.f[v * m + u] = ws.ft[u * m + v];
-                    }
-                }
-            }
-        }
+        transpose_square(&ws.ft, &mut ws.f, m);
     }
 
     /// Fold each length-`m` row of `src` modulo `q_out` into `dst`, optionally weighted.
@@ -409,6 +390,49 @@ impl Odwfs {
         let mut out = vec![0f32; self.m * self.m];
         kernels::abs2_scaled(&ws.f, self.scale_focal, &mut out);
         Ok(out)
+    }
+}
+
+/// `dst[j * dst_stride + rows[i]] = src[i * src_stride + j]` for `j < m`: the first `m` columns of
+/// the rows of `src`, written as columns `rows[i]` of `dst`. Tiled for the caches.
+fn transpose_rows(
+    src: &[Complex32],
+    src_stride: usize,
+    rows: &[usize],
+    m: usize,
+    dst: &mut [Complex32],
+    dst_stride: usize,
+) {
+    const T: usize = 8;
+    for i0 in (0..rows.len()).step_by(T) {
+        let i1 = (i0 + T).min(rows.len());
+        for j0 in (0..m).step_by(T) {
+            let j1 = (j0 + T).min(m);
+            for i in i0..i1 {
+                let y = rows[i];
+                let s = &src[i * src_stride + j0..i * src_stride + j1];
+                for (dj, v) in s.iter().enumerate() {
+                    dst[(j0 + dj) * dst_stride + y] = *v;
+                }
+            }
+        }
+    }
+}
+
+/// `dst[c][r] = src[r][c]` for an `m x m` row-major matrix. Tiled for the caches.
+fn transpose_square(src: &[Complex32], dst: &mut [Complex32], m: usize) {
+    const T: usize = 8;
+    for r0 in (0..m).step_by(T) {
+        let r1 = (r0 + T).min(m);
+        for c0 in (0..m).step_by(T) {
+            let c1 = (c0 + T).min(m);
+            for r in r0..r1 {
+                let s = &src[r * m + c0..r * m + c1];
+                for (dc, v) in s.iter().enumerate() {
+                    dst[(c0 + dc) * m + r] = *v;
+                }
+            }
+        }
     }
 }
 
