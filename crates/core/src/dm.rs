@@ -113,10 +113,14 @@ impl DeformableMirror {
                         .map(|r| {
                             let row = &values[r * size..(r + 1) * size];
                             match row.iter().position(|&v| v != 0.0) {
-                                Some(a) => (
-                                    a,
-                                    size - row.iter().rev().position(|&v| v != 0.0).unwrap_or(0),
-                                ),
+                                Some(a) => {
+                                    let b = size
+                                        - row.iter().rev().position(|&v| v != 0.0).unwrap_or(0);
+                                    // Widen to a multiple of 8 (zeros), inside the patch.
+                                    let w = (b - a).div_ceil(8) * 8;
+                                    let b2 = (a + w).min(size);
+                                    (b2.saturating_sub(w), b2)
+                                }
                                 None => (0, 0),
                             }
                         })
