@@ -85,6 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_simulate)
 
+    s = sub.add_parser(
+        "train",
+        help="train the CNN / CNN+MVM reconstructor (PyTorch; see training/README.md)",
+        add_help=False,
+    )
+
     # Subcommands provided by other modules register themselves here.
     for mod in ("dataset",):
         try:
@@ -96,7 +102,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _train(argv: list[str]) -> int:
+    try:
+        from nlwfs_train.cli import main as train_main  # imports no torch
+    except ImportError as e:
+        print(
+            "nlwfs: error: `nlwfs train` needs the training package and PyTorch: "
+            "pip install -r training/requirements.txt && pip install --no-deps -e training "
+            f"({e})",
+            file=sys.stderr,
+        )
+        return 2
+    return int(train_main(argv, prog="nlwfs train") or 0)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:
+        return _train(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

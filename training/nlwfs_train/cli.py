@@ -17,16 +17,32 @@ import argparse
 import os
 import sys
 
-__all__ = ["build_parser", "main"]
+__all__ = ["add_arguments", "add_cli", "build_parser", "main", "run_args"]
+
+DESCRIPTION = (
+    "Train the Landman & Haffert 2020 CNN (mode cnn) or the CNN on top of an MVM (mode "
+    "cnn+mvm) on an nlwfs dataset, then export it (safetensors with BatchNorm folded and int8 "
+    "calibration, plus ONNX)."
+)
 
 
 def build_parser(prog: str = "nlwfs train") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=prog,
-        description="Train the Landman & Haffert 2020 CNN (mode cnn) or the CNN on top of an "
-        "MVM (mode cnn+mvm) on an nlwfs dataset, then export it (safetensors with BatchNorm "
-        "folded and int8 calibration, plus ONNX).",
+    p = argparse.ArgumentParser(prog=prog, description=DESCRIPTION)
+    add_arguments(p)
+    return p
+
+
+def add_cli(subparsers: argparse._SubParsersAction, *_unused: object) -> None:
+    """Register ``train`` on the nlwfs command line's subparsers (imports no torch).
+    ``args.func(args)`` then runs it and returns the exit status."""
+    s = subparsers.add_parser(
+        "train", help="train the CNN / CNN+MVM reconstructor (PyTorch)", description=DESCRIPTION
     )
+    add_arguments(s)
+    s.set_defaults(func=lambda args: run_args(args, prog="nlwfs train"))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset store (nlwfs dataset)")
     p.add_argument("--mode", choices=("cnn", "cnn+mvm"), default="cnn+mvm")
     p.add_argument("--mvm", help="MVM file (mode cnn+mvm): nlwfs.Mvm, .npz, .safetensors, .npy")
@@ -65,7 +81,6 @@ def build_parser(prog: str = "nlwfs train") -> argparse.ArgumentParser:
     p.add_argument("--block-mib", type=int, default=256, help="read block size (MiB)")
     p.add_argument("--calibration-samples", type=int, default=2048)
     p.add_argument("--calibration-percentile", type=float, default=99.99)
-    return p
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -135,7 +150,12 @@ def _passive_openmp() -> None:
 
 
 def main(argv: list[str] | None = None, prog: str = "nlwfs train") -> int:
-    args = build_parser(prog).parse_args(argv)
+    """``nlwfs train ARGS``: parse ``argv`` (default ``sys.argv[1:]``), run, return the status."""
+    return run_args(build_parser(prog).parse_args(argv), prog)
+
+
+def run_args(args: argparse.Namespace, prog: str = "nlwfs train") -> int:
+    """Run parsed arguments; errors become a message on stderr and the exit status."""
     _passive_openmp()
     try:
         import torch  # noqa: F401

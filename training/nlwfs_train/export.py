@@ -73,8 +73,12 @@ def _noop(msg: str) -> None:
 
 
 def _replace_atomic(tmp: Path, path: Path) -> None:
+    """fsync ``tmp``, give it the usual file mode (safetensors creates 0600), rename it."""
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
+    umask = os.umask(0o022)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     os.replace(tmp, path)
 
 
@@ -103,7 +107,7 @@ def calibrate_int8(
             for b in data.eval_batches(idx, batch_size):
                 acts = net.activations(torch.from_numpy(b.x))
                 for k, (_, a) in enumerate(acts):
-                    a = a.abs().double()
+                    a = a.abs()
                     if pass_ == 0:
                         absmax[k] = max(absmax[k], float(a.max()))
                     elif absmax[k] > 0:
@@ -226,7 +230,11 @@ def export_model(
     log(f"wrote {path}")
     result: dict[str, Any] = {"metadata": str_meta, "max_fold_error": err, "path": str(path)}
     if onnx_path is not None:
-        result["onnx"] = export_onnx(tensors, data.n, onnx_path, str_meta, log=log)
+        try:
+            result["onnx"] = export_onnx(tensors, data.n, onnx_path, str_meta, log=log)
+        except Exception as e:  # the safetensors file is the primary artefact; keep it
+            log(f"WARNING: ONNX export to {onnx_path} failed ({type(e).__name__}: {e})")
+            result["onnx"] = {"path": str(onnx_path), "error": f"{type(e).__name__}: {e}"}
     return result
 
 
@@ -335,7 +343,7 @@ def export_checkpoint(
         raise ValueError(f"MVM mismatch: checkpoint trained with {ck_mvm}, given {data_mvm}")
     if ck["best_model"] is None:
         raise ValueError(f"{checkpoint} has no best model yet")
-    model = ReconstructorCNN(data.n, data.num_modes, cfg["head_batchnorm"], seed=None)
+    model = ReconstructorCNN(data.n, data.num_modes, cfg["head_batchnorm"], seed=0)
     model.load_state_dict(ck["best_model"])
     h = ck["history"]
     summary = {

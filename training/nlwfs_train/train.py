@@ -305,7 +305,10 @@ def train(
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
     data_id = data.identity()
-    mvm_id = data.mvm.identity() if data.mvm is not None else None
+    mvm_id = data.mvm.identity() if (data.mvm is not None and cfg.mode == "cnn+mvm") else None
+    # Temporary files of a run killed while writing (the real files are intact).
+    for stale in paths.out_dir.glob(f".{paths.name}.*.tmp-*"):
+        stale.unlink(missing_ok=True)
 
     model = ReconstructorCNN(data.n, data.num_modes, cfg.head_batchnorm, seed=cfg.seed)
     model.train()
@@ -424,7 +427,7 @@ def train(
             "baseline": baseline,
             "elapsed_s": elapsed,
             "rng": {"torch": torch.get_rng_state()},
-            "versions": {"torch": torch.__version__},
+            "versions": {"torch": str(torch.__version__)},
         }
         _save_checkpoint(paths.checkpoint, state)
         _write_json(paths.history, {"baseline": baseline, "history": history})
@@ -440,7 +443,7 @@ def train(
 
     if best_state is None:
         raise ValueError("no epoch was trained (epochs <= checkpoint epoch and no best model)")
-    best = ReconstructorCNN(data.n, data.num_modes, cfg.head_batchnorm, seed=None)
+    best = ReconstructorCNN(data.n, data.num_modes, cfg.head_batchnorm, seed=0)
     best.load_state_dict(best_state)
     best.eval()
     result = TrainResult(
@@ -492,7 +495,7 @@ def training_summary(result: TrainResult, cfg: TrainConfig) -> dict[str, Any]:
         "seed": cfg.seed,
         "bf16": cfg.bf16,
         "threads": torch.get_num_threads(),
-        "torch": torch.__version__,
+        "torch": str(torch.__version__),
         "val_loss": [round(x["val_loss"], 6) for x in h],
         "train_loss": [round(x["train_loss"], 6) for x in h],
     }

@@ -6,7 +6,6 @@ import json
 
 import pytest
 import torch
-
 from nlwfs_train.model import (
     ReconstructorCNN,
     architecture,
@@ -48,8 +47,10 @@ def test_forward_shapes(n):
 
 
 def test_init_is_deterministic_by_seed():
-    a, b, c = ReconstructorCNN(8, 16, seed=3), ReconstructorCNN(8, 16, seed=3), ReconstructorCNN(
-        8, 16, seed=4
+    a, b, c = (
+        ReconstructorCNN(8, 16, seed=3),
+        ReconstructorCNN(8, 16, seed=3),
+        ReconstructorCNN(8, 16, seed=4),
     )
     for (k, va), vb, vc in zip(
         a.state_dict().items(), b.state_dict().values(), c.state_dict().values(), strict=True

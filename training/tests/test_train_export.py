@@ -8,15 +8,14 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import make_dataset, make_mvm_matrix, tiny_config
-from safetensors import safe_open
-from safetensors.numpy import load_file
-
 from nlwfs_train.data import TrainingData
 from nlwfs_train.export import export_checkpoint, export_model, load_exported
 from nlwfs_train.model import ReconstructorCNN, fold_batchnorm
 from nlwfs_train.mvm import load_mvm
 from nlwfs_train.train import TrainConfig, train
+from safetensors import safe_open
+from safetensors.numpy import load_file
+from train_helpers import make_dataset, make_mvm_matrix, tiny_config
 
 # The paper's layer sequence, written out independently of the package: (stride, padding).
 PAPER_CONVS = [(1, 1), (1, 1), (2, 1), (1, 1), (1, 1), (1, 0)]
@@ -31,7 +30,9 @@ def conv2d_np(a, w, b, stride, pad):
     out = np.zeros((bsz, o, ho, wo))
     for ky in range(kh):
         for kx in range(kw):
-            patch = ap[:, :, ky : ky + stride * (ho - 1) + 1 : stride, kx : kx + stride * (wo - 1) + 1 : stride]
+            rows = slice(ky, ky + stride * (ho - 1) + 1, stride)
+            cols = slice(kx, kx + stride * (wo - 1) + 1, stride)
+            patch = ap[:, :, rows, cols]
             out += np.einsum("bchw,oc->bohw", patch, w[:, :, ky, kx])
     return out + b[None, :, None, None]
 

@@ -6,10 +6,9 @@ import dataclasses
 
 import pytest
 import torch
-from conftest import FakeDataset, make_dataset
-
 from nlwfs_train.data import TrainingData
 from nlwfs_train.train import NonFiniteLossError, TrainConfig, load_checkpoint, train
+from train_helpers import FakeDataset, make_dataset
 
 
 def quiet(msg: str) -> None:

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import nlwfs
 import numpy as np
 import pytest
-from conftest import make_dataset, tiny_config
-
-import nlwfs
 from nlwfs_train.data import TrainingData
 from nlwfs_train.mvm import load_mvm
+from train_helpers import make_dataset, tiny_config
 
 
 def test_blocks_are_bounded_and_cover_each_sample_once(tiny_ds):

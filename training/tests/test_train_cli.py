@@ -1,0 +1,80 @@
+"""Command line: ``nlwfs_train.cli.main(argv)`` and ``python -m nlwfs_train``."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import nlwfs_train.data
+import numpy as np
+import pytest
+from nlwfs_train.cli import main
+from nlwfs_train.train import load_checkpoint
+from train_helpers import tiny_config
+
+
+@pytest.fixture
+def fake_store(monkeypatch, tiny_ds):
+    monkeypatch.setattr(nlwfs_train.data, "open_dataset", lambda path: tiny_ds)
+    return "data/tiny.zarr"
+
+
+@pytest.fixture
+def mvm_npz(tmp_path, tiny_cfg, tiny_mvm):
+    p = tmp_path / "mvm.npz"
+    np.savez(p, matrix=tiny_mvm.matrix, config_hash=tiny_cfg.hash())
+    return str(p)
+
+
+def test_cli_train_resume_and_export(tmp_path, fake_store, mvm_npz, capsys):
+    out = str(tmp_path / "models")
+    base = ["--data", fake_store, "--mode", "cnn+mvm", "--mvm", mvm_npz, "--out", out]
+    opts = ["--no-progress", "--no-onnx", "--seed", "1", "--threads", "1"]
+    assert main([*base, "--epochs", "1", *opts]) == 0
+    assert "best validation J" in capsys.readouterr().out
+    ckpt = tmp_path / "models" / "cnn_mvm.ckpt.pt"
+    assert load_checkpoint(ckpt)["epoch"] == 1
+    assert main([*base, "--epochs", "1", *opts]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert main([*base, "--epochs", "2", "--resume", *opts]) == 0
+    assert load_checkpoint(ckpt)["epoch"] == 2
+    assert main([*base, "--export-only", *opts]) == 0
+    assert (tmp_path / "models" / "cnn_mvm.safetensors").exists()
+
+
+def test_cli_refuses_mvm_of_another_config(tmp_path, fake_store, tiny_mvm, capsys):
+    p = tmp_path / "other.npz"
+    np.savez(p, matrix=tiny_mvm.matrix, config_hash=tiny_config(beta=1.0).hash())
+    rc = main(["--data", fake_store, "--mvm", str(p), "--out", str(tmp_path), "--no-progress"])
+    assert rc == 2
+    assert "config hash mismatch" in capsys.readouterr().err
+
+
+def test_cli_needs_mvm_for_cnn_mvm(tmp_path, fake_store, capsys):
+    assert main(["--data", fake_store, "--out", str(tmp_path)]) == 2
+    assert "needs --mvm" in capsys.readouterr().err
+
+
+def test_module_entry_point_and_lazy_torch():
+    r = subprocess.run(
+        [sys.executable, "-m", "nlwfs_train", "--help"], capture_output=True, text=True
+    )
+    assert r.returncode == 0 and "--resume" in r.stdout and "--bf16" in r.stdout
+    code = "import sys, nlwfs_train, nlwfs_train.cli; assert 'torch' not in sys.modules"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_add_cli_hooks_into_a_parent_parser(tmp_path, fake_store, mvm_npz):
+    import argparse
+
+    from nlwfs_train.cli import add_cli
+
+    parser = argparse.ArgumentParser(prog="nlwfs")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_cli(sub)
+    args = parser.parse_args(
+        ["train", "--data", fake_store, "--mvm", mvm_npz, "--out", str(tmp_path)]
+        + ["--epochs", "1", "--no-progress", "--no-onnx", "--threads", "1"]
+    )
+    assert args.func(args) == 0
+    assert (tmp_path / "cnn_mvm.safetensors").exists()
