@@ -52,7 +52,7 @@ class Config:
     gain: float = 0.3
     leakage: float = 0.003
     iterations: int = 1000
-    stroke_limit_rad: float = 50.0
+    stroke_limit_rad: float = 300.0
     # Calibration and learning (used by the dataset, MVM and training stages).
     push_rad: float = 0.3
     extra: dict[str, Any] = field(default_factory=dict, compare=True, hash=False)

@@ -311,6 +311,7 @@ mod tests {
             wind_ms: 0.0,
             leakage: 0.0,
             iterations: 80,
+            stroke_limit_rad: 1e4,
             ..small()
         };
         let sim = Simulator::new(&cfg).unwrap();
@@ -330,6 +331,7 @@ mod tests {
         let s_fit = PupilMetrics::new(&amp).strehl(&res);
         let s_end = *t.strehl.last().unwrap() as f64;
         assert!(t.strehl[0] < 0.2, "uncorrected Strehl {}", t.strehl[0]);
+        assert_eq!(t.clipped, 0);
         assert!(
             (s_end - s_fit).abs() < 0.01,
             "loop {s_end} vs fitting {s_fit}"

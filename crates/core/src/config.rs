@@ -50,7 +50,9 @@ pub struct SimConfig {
     pub leakage: f64,
     /// Closed-loop iterations per run.
     pub iterations: usize,
-    /// DM stroke limit per actuator (radians at the sensing wavelength).
+    /// DM stroke limit per actuator coefficient (radians at the sensing wavelength). The default,
+    /// 300 rad (48 um of wavefront at 1 um), is out of reach of the paper's turbulence: the paper
+    /// does not clip.
     pub stroke_limit_rad: f64,
 }
 
@@ -78,7 +80,7 @@ impl Default for SimConfig {
             gain: 0.3,
             leakage: 0.003,
             iterations: 1000,
-            stroke_limit_rad: 50.0,
+            stroke_limit_rad: 300.0,
         }
     }
 }

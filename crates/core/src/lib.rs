@@ -8,6 +8,8 @@
 //! - 2D arrays are row-major, indexed `[row = y][col = x]`.
 //! - Grid pixel centres follow hcipy: `x_i = -L/2 + (i + 0.5) L / N`.
 
+pub mod atmosphere;
+pub mod closed_loop;
 pub mod config;
 pub mod dm;
 pub mod error;
@@ -18,10 +20,6 @@ pub mod odwfs;
 pub mod simulator;
 pub mod strehl;
 
-#[cfg(feature = "wip-atmosphere")]
-pub mod atmosphere;
-#[cfg(feature = "wip-atmosphere")]
-pub mod closed_loop;
 #[cfg(feature = "wip-mvm")]
 pub mod mvm;
 
