@@ -7,6 +7,15 @@ __version__: str
 
 def validate_config(config_json: str) -> None: ...
 def num_threads() -> int: ...
+def closed_loop_runs(
+    config_json: str,
+    kind: str,
+    obj: object | None,
+    seed: int,
+    first_run: int,
+    runs: int,
+    photons: float | None = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.uint64]]: ...
 
 class Simulator:
     def __init__(self, config_json: str) -> None: ...

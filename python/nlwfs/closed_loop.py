@@ -143,9 +143,7 @@ def closed_loop(
     try:
         for r0 in range(0, runs, batch):
             k = min(batch, runs - r0)
-            s, m, c = _native.closed_loop_runs(
-                config.core_json(), kind, obj, int(seed), r0, k, ph
-            )
+            s, m, c = _native.closed_loop_runs(config.core_json(), kind, obj, int(seed), r0, k, ph)
             strehl.append(s)
             rms.append(m)
             clipped.append(c)

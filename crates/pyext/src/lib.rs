@@ -4,10 +4,15 @@
 //! C-contiguous float32 arrays whose shapes the Python layer has already checked, and checks them
 //! again (the core returns errors; nothing here panics on bad input).
 
+use nlwfs_core::closed_loop::{
+    LoopInput, LoopRunner, LoopTrace, OracleReconstructor, Reconstructor,
+};
 use nlwfs_core::noise::stream_rng;
 use nlwfs_core::{Error, SimConfig};
 use numpy::ndarray::{Array2, Array3, Array4};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyArray4, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyArray4, PyReadonlyArrayDyn, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyValueError};
 use pyo3::prelude::*;
 use std::sync::Mutex;
@@ -252,6 +257,111 @@ impl Simulator {
     }
 }
 
+/// A Python callable `f(map: (2, m, m) float32) -> (n_act,) float32` as a loop reconstructor.
+struct PyReconstructor {
+    f: Py<PyAny>,
+    n_out: usize,
+}
+
+impl Reconstructor for PyReconstructor {
+    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
+        Python::attach(|py| -> PyResult<()> {
+            let no = self.n_out;
+            let arr = Array3::from_shape_vec((2, no, no), input.map.to_vec())
+                .expect("map shape")
+                .into_pyarray(py);
+            let r = self.f.call1(py, (arr,))?;
+            let r: PyReadonlyArrayDyn<'_, f32> = r.extract(py)?;
+            let v = r.as_slice()?;
+            if v.len() != out.len() {
+                return Err(PyValueError::new_err(format!(
+                    "the reconstructor returned {} coefficients, expected {}",
+                    v.len(),
+                    out.len()
+                )));
+            }
+            out.copy_from_slice(v);
+            Ok(())
+        })
+        .map_err(|e| Error::value("reconstructor", format!("Python reconstructor failed: {e}")))
+    }
+}
+
+type LoopArrays<'py> = (
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray1<u64>>,
+);
+
+/// Runs `first_run .. first_run + runs` of the closed loop described by `config_json`, in
+/// parallel; returns (strehl (runs, iters), residual_rms (runs, iters), clipped (runs,)).
+#[pyfunction]
+#[pyo3(signature = (config_json, kind, obj, seed, first_run, runs, photons=None))]
+fn closed_loop_runs<'py>(
+    py: Python<'py>,
+    config_json: &str,
+    kind: &str,
+    obj: Option<Py<PyAny>>,
+    seed: u64,
+    first_run: u64,
+    runs: usize,
+    photons: Option<f64>,
+) -> PyResult<LoopArrays<'py>> {
+    let cfg = SimConfig::from_json(config_json).map_err(to_py)?;
+    let iters = cfg.iterations;
+    let no = cfg.output_pixels;
+    let traces = match kind {
+        "oracle" => py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+            let sim = nlwfs_core::Simulator::new(&cfg)?;
+            let runner = LoopRunner::new(&sim, &cfg, photons)?;
+            let oracle = OracleReconstructor::new(&sim)?;
+            runner.run_many(
+                || -> nlwfs_core::Result<Box<dyn Reconstructor>> { Ok(Box::new(oracle.clone())) },
+                seed,
+                first_run,
+                runs,
+            )
+        }),
+        "python" => {
+            let f = obj.ok_or_else(|| PyValueError::new_err("missing Python reconstructor"))?;
+            py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+                let sim = nlwfs_core::Simulator::new(&cfg)?;
+                let runner = LoopRunner::new(&sim, &cfg, photons)?;
+                (0..runs as u64)
+                    .map(|r| {
+                        let fr = Python::attach(|py| f.clone_ref(py));
+                        let mut rec = PyReconstructor { f: fr, n_out: no };
+                        runner.run(&mut rec, seed, first_run + r)
+                    })
+                    .collect()
+            })
+        }
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "unknown reconstructor kind {other:?}"
+            )))
+        }
+    }
+    .map_err(to_py)?;
+    let mut strehl = Vec::with_capacity(runs * iters);
+    let mut rms = Vec::with_capacity(runs * iters);
+    let mut clipped = Vec::with_capacity(runs);
+    for t in &traces {
+        strehl.extend_from_slice(&t.strehl);
+        rms.extend_from_slice(&t.residual_rms);
+        clipped.push(t.clipped);
+    }
+    Ok((
+        Array2::from_shape_vec((runs, iters), strehl)
+            .expect("trace shape")
+            .into_pyarray(py),
+        Array2::from_shape_vec((runs, iters), rms)
+            .expect("trace shape")
+            .into_pyarray(py),
+        numpy::ndarray::Array1::from_vec(clipped).into_pyarray(py),
+    ))
+}
+
 /// Validate a config JSON with the core's rules; raises ValueError naming the field.
 #[pyfunction]
 fn validate_config(config_json: &str) -> PyResult<()> {
@@ -269,6 +379,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Simulator>()?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(closed_loop_runs, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

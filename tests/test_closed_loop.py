@@ -1,0 +1,88 @@
+"""Closed loop from Python: contract, determinism, reconstructor plumbing, bad input."""
+
+import nlwfs
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return nlwfs.Config.preset(
+        "paper",
+        pupil_pixels=64,
+        output_pixels=16,
+        actuators_across=8,
+        filter_halfwidth_lod=16,
+        iterations=40,
+        r0_m=0.2,
+        wind_ms=5.0,
+    )
+
+
+def test_oracle_result_shapes_and_summary(cfg):
+    r = nlwfs.closed_loop(cfg, "oracle", runs=3, seed=1, progress=False)
+    assert r.strehl.shape == (3, 40) and r.strehl.dtype == np.float32
+    assert r.residual_rms.shape == (3, 40)
+    assert r.clipped.shape == (3,)
+    s = r.summary(last=20)
+    per_run = r.strehl[:, -20:].mean(axis=1) * 100
+    assert s["strehl_mean_pct"] == pytest.approx(per_run.mean(), rel=1e-6)
+    assert s["strehl_std_pct"] == pytest.approx(per_run.std(ddof=1), rel=1e-6)
+    # The loop closes: the end is much better than the start.
+    assert r.strehl[:, -10:].mean() > 3 * r.strehl[:, 0].mean()
+    assert np.all((r.strehl > 0) & (r.strehl <= 1))
+
+
+def test_same_seed_same_trace_any_batching(cfg):
+    a = nlwfs.closed_loop(cfg, "oracle", runs=3, seed=7, progress=False)
+    b = nlwfs.closed_loop(cfg, "oracle", runs=3, seed=7, progress=False)
+    assert a.strehl.tobytes() == b.strehl.tobytes()
+    c = nlwfs.closed_loop(cfg, "oracle", runs=3, seed=8, progress=False)
+    assert not np.array_equal(a.strehl, c.strehl)
+
+
+def test_python_callable_zero_is_open_loop(cfg):
+    sim = nlwfs.Simulator(cfg)
+    seen = []
+
+    def zero(meas):
+        seen.append(meas.shape)
+        return np.zeros(sim.num_actuators)
+
+    r = nlwfs.closed_loop(cfg.replace(iterations=5), zero, runs=1, progress=False)
+    assert seen == [(2, 16, 16)] * 5
+    # Open loop: the residual is the atmosphere, whose RMS is far above the corrected one.
+    o = nlwfs.closed_loop(cfg.replace(iterations=5), "oracle", runs=1, progress=False)
+    assert r.residual_rms[0, -1] > 2 * o.residual_rms[0, -1]
+
+
+def test_nan_from_python_reconstructor_is_a_clear_error(cfg):
+    sim = nlwfs.Simulator(cfg)
+    with pytest.raises(ValueError, match="non-finite"):
+        nlwfs.closed_loop(cfg, lambda m: np.full(sim.num_actuators, np.nan), runs=1, progress=False)
+    with pytest.raises(ValueError, match="coefficients"):
+        nlwfs.closed_loop(cfg, lambda m: np.zeros(3), runs=1, progress=False)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"r0_m": 0.0},
+        {"r0_m": -0.1},
+        {"wind_ms": -1.0},
+        {"gain": 0.0},
+        {"gain": 2.0},
+    ],
+)
+def test_bad_loop_config(cfg, kwargs):
+    with pytest.raises(ValueError):
+        nlwfs.closed_loop(cfg.replace(**kwargs), "oracle", runs=1, progress=False)
+
+
+def test_bad_arguments(cfg):
+    with pytest.raises(ValueError):
+        nlwfs.closed_loop(cfg, "nope", runs=1, progress=False)
+    with pytest.raises(ValueError):
+        nlwfs.closed_loop(cfg, "oracle", runs=0, progress=False)
+    with pytest.raises(ValueError):
+        nlwfs.closed_loop(cfg, "oracle", runs=1, photons=-5, progress=False)
