@@ -15,13 +15,11 @@ pub mod dm;
 pub mod error;
 pub mod grid;
 pub mod kernels;
+pub mod mvm;
 pub mod noise;
 pub mod odwfs;
 pub mod simulator;
 pub mod strehl;
-
-#[cfg(feature = "wip-mvm")]
-pub mod mvm;
 
 pub use config::SimConfig;
 pub use error::{Error, Result};
