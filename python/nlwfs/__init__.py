@@ -7,8 +7,17 @@ reconstructors) with a numpy-in, numpy-out Python front. Reproduces Landman & Ha
 from . import _native
 from .closed_loop import LoopResult, closed_loop
 from .config import PRESETS, Config
+from .mvm import Mvm
 from .simulator import Simulator
 
 __version__ = _native.__version__
 
-__all__ = ["Config", "LoopResult", "PRESETS", "Simulator", "__version__", "closed_loop"]
+__all__ = [
+    "Config",
+    "LoopResult",
+    "Mvm",
+    "PRESETS",
+    "Simulator",
+    "__version__",
+    "closed_loop",
+]

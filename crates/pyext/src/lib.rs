@@ -7,6 +7,7 @@
 use nlwfs_core::closed_loop::{
     LoopInput, LoopRunner, LoopTrace, OracleReconstructor, Reconstructor,
 };
+use nlwfs_core::mvm::{CalibrationOptions, FastMvm, FastMvmOptions, Precision};
 use nlwfs_core::noise::stream_rng;
 use nlwfs_core::{Error, SimConfig};
 use numpy::ndarray::{Array2, Array3, Array4};
@@ -257,6 +258,210 @@ impl Simulator {
     }
 }
 
+fn precision(name: &str) -> PyResult<Precision> {
+    match name {
+        "fp32" | "f32" => Ok(Precision::F32),
+        "int16" | "i16" => Ok(Precision::I16),
+        "int8" | "i8" => Ok(Precision::I8),
+        other => Err(PyValueError::new_err(format!(
+            "precision must be 'fp32', 'int16' or 'int8', got {other:?}"
+        ))),
+    }
+}
+
+/// The linear MVM reconstructor (interaction matrix, Tikhonov inverse, fast apply).
+#[pyclass(frozen, module = "nlwfs._native")]
+struct Mvm {
+    mvm: nlwfs_core::mvm::Mvm,
+    fast: FastMvm,
+}
+
+impl Mvm {
+    fn wrap(mvm: nlwfs_core::mvm::Mvm, prec: Precision, threads: usize) -> PyResult<Self> {
+        let fast = mvm
+            .fast(FastMvmOptions {
+                precision: prec,
+                threads,
+                ..FastMvmOptions::default()
+            })
+            .map_err(to_py)?;
+        Ok(Mvm { mvm, fast })
+    }
+}
+
+#[pymethods]
+impl Mvm {
+    /// Calibrate against a simulator: push-pull interaction matrix and the alpha sweep.
+    #[staticmethod]
+    #[pyo3(signature = (sim, photons, seed, n_val, rms_lo, rms_hi, push_rad, alphas=None))]
+    fn calibrate(
+        py: Python<'_>,
+        sim: &Simulator,
+        photons: Option<f64>,
+        seed: u64,
+        n_val: usize,
+        rms_lo: f64,
+        rms_hi: f64,
+        push_rad: f64,
+        alphas: Option<Vec<f64>>,
+    ) -> PyResult<Self> {
+        let opts = CalibrationOptions {
+            push_rad,
+            photons,
+            n_val,
+            rms_range: (rms_lo, rms_hi),
+            alphas: alphas.unwrap_or_else(nlwfs_core::mvm::default_alphas),
+            seed,
+        };
+        let mvm = py
+            .detach(|| nlwfs_core::mvm::calibrate(&sim.sim, &opts))
+            .map_err(to_py)?;
+        Self::wrap(mvm, Precision::F32, 1)
+    }
+
+    /// Build from an interaction matrix `(n_meas, n_act)` and a given alpha.
+    #[staticmethod]
+    fn from_interaction_matrix(
+        py: Python<'_>,
+        a: PyReadonlyArrayDyn<'_, f32>,
+        alpha: f64,
+        config_json: &str,
+    ) -> PyResult<Self> {
+        let cfg = SimConfig::from_json(config_json).map_err(to_py)?;
+        let shape = a.shape().to_vec();
+        if shape.len() != 2 {
+            return Err(PyValueError::new_err(
+                "`a` must be a 2-D (n_meas, n_act) array",
+            ));
+        }
+        let v = a
+            .as_slice()
+            .map_err(|_| PyValueError::new_err("`a` must be C-contiguous"))?;
+        let m = nlwfs_core::mvm::mat_from_row_major(v, shape[0], shape[1]).map_err(to_py)?;
+        let mvm = py
+            .detach(|| nlwfs_core::mvm::Mvm::with_alpha(m, alpha))
+            .map_err(to_py)?
+            .with_config(&cfg);
+        Self::wrap(mvm, Precision::F32, 1)
+    }
+
+    /// Load a saved MVM; refuses a file made for another config when `config_json` is given.
+    #[staticmethod]
+    #[pyo3(signature = (path, config_json=None, precision="fp32", threads=1))]
+    fn load(
+        py: Python<'_>,
+        path: &str,
+        config_json: Option<&str>,
+        precision: &str,
+        threads: usize,
+    ) -> PyResult<Self> {
+        let expected = config_json
+            .map(SimConfig::from_json)
+            .transpose()
+            .map_err(to_py)?;
+        let prec = self::precision(precision)?;
+        let mvm = py
+            .detach(|| nlwfs_core::mvm::Mvm::load(path, expected.as_ref()))
+            .map_err(to_py)?;
+        Self::wrap(mvm, prec, threads)
+    }
+
+    fn save(&self, py: Python<'_>, path: &str) -> PyResult<()> {
+        py.detach(|| self.mvm.save(path)).map_err(to_py)
+    }
+
+    #[getter]
+    fn alpha(&self) -> f64 {
+        self.mvm.alpha()
+    }
+    #[getter]
+    fn num_actuators(&self) -> usize {
+        self.mvm.n_act()
+    }
+    #[getter]
+    fn num_measurements(&self) -> usize {
+        self.mvm.n_meas()
+    }
+    #[getter]
+    fn config_json(&self) -> Option<String> {
+        self.mvm.config_json().map(str::to_string)
+    }
+    #[getter]
+    fn precision(&self) -> &'static str {
+        match self.fast.precision() {
+            Precision::F32 => "fp32",
+            Precision::I16 => "int16",
+            Precision::I8 => "int8",
+        }
+    }
+    #[getter]
+    fn threads(&self) -> usize {
+        self.fast.threads()
+    }
+
+    /// Reconstruction matrix R `(n_act, n_meas)` float32 (a copy).
+    #[getter]
+    fn matrix<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f32>> {
+        Array2::from_shape_vec(
+            (self.mvm.n_act(), self.mvm.n_meas()),
+            self.mvm.r_row_major(),
+        )
+        .expect("R shape")
+        .into_pyarray(py)
+    }
+
+    /// Interaction matrix A `(n_meas, n_act)` float64 (a copy).
+    #[getter]
+    fn interaction_matrix<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        let a = self.mvm.a();
+        Array2::from_shape_fn((a.nrows(), a.ncols()), |(i, j)| a[(i, j)]).into_pyarray(py)
+    }
+
+    /// The alpha sweep: (alphas, mean squared coefficient errors), or None.
+    #[getter]
+    fn sweep(&self) -> Option<(Vec<f64>, Vec<f64>)> {
+        self.mvm.sweep().map(|s| (s.alphas.clone(), s.mse.clone()))
+    }
+
+    /// `c_hat = R s` for vectors `(B, n_meas)` float32 -> `(B, n_act)`.
+    fn apply<'py>(
+        &self,
+        py: Python<'py>,
+        s: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let nm = self.mvm.n_meas();
+        let na = self.mvm.n_act();
+        let v = slice(&s, "s")?;
+        if v.len() % nm != 0 {
+            return Err(PyValueError::new_err(format!(
+                "`s` must hold whole ({nm},) measurement vectors, got shape {:?}",
+                s.shape()
+            )));
+        }
+        let b = v.len() / nm;
+        let mut out = vec![0f32; b * na];
+        py.detach(|| -> nlwfs_core::Result<()> {
+            for (x, o) in v.chunks(nm).zip(out.chunks_mut(na)) {
+                self.fast.apply(x, o)?;
+            }
+            Ok(())
+        })
+        .map_err(to_py)?;
+        Ok(Array2::from_shape_vec((b, na), out)
+            .expect("c shape")
+            .into_pyarray(py))
+    }
+}
+
+/// The MVM as a loop reconstructor (fp32, one thread per run).
+struct MvmLoop(FastMvm);
+
+impl Reconstructor for MvmLoop {
+    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
+        self.0.apply(input.vector, out)
+    }
+}
+
 /// A Python callable `f(map: (2, m, m) float32) -> (n_act,) float32` as a loop reconstructor.
 struct PyReconstructor {
     f: Py<PyAny>,
@@ -322,6 +527,39 @@ fn closed_loop_runs<'py>(
                 runs,
             )
         }),
+        "mvm" => {
+            let obj = obj.ok_or_else(|| PyValueError::new_err("missing MVM"))?;
+            let m = obj.bind(py).cast::<Mvm>()?.clone();
+            let m = m.get();
+            if m.mvm.n_act() == 0 {
+                return Err(PyValueError::new_err("empty MVM"));
+            }
+            py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+                let sim = nlwfs_core::Simulator::new(&cfg)?;
+                if sim.num_measurements() != m.mvm.n_meas() || sim.num_actuators() != m.mvm.n_act()
+                {
+                    return Err(Error::shape(
+                        "mvm",
+                        format!("{} x {}", sim.num_actuators(), sim.num_measurements()),
+                        format!("{} x {}", m.mvm.n_act(), m.mvm.n_meas()),
+                    ));
+                }
+                let runner = LoopRunner::new(&sim, &cfg, photons)?;
+                let prec = m.fast.precision();
+                runner.run_many(
+                    || -> nlwfs_core::Result<Box<dyn Reconstructor>> {
+                        Ok(Box::new(MvmLoop(m.mvm.fast(FastMvmOptions {
+                            precision: prec,
+                            threads: 1,
+                            ..FastMvmOptions::default()
+                        })?)))
+                    },
+                    seed,
+                    first_run,
+                    runs,
+                )
+            })
+        }
         "python" => {
             let f = obj.ok_or_else(|| PyValueError::new_err("missing Python reconstructor"))?;
             py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
@@ -377,6 +615,7 @@ fn num_threads() -> usize {
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Simulator>()?;
+    m.add_class::<Mvm>()?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(closed_loop_runs, m)?)?;

@@ -1,0 +1,211 @@
+"""The linear MVM reconstructor (Landman & Haffert 2020, section 2.1): push-pull interaction
+matrix, Tikhonov inverse ``R = (A^T A + alpha I)^-1 A^T`` with alpha chosen by a validation sweep,
+and a fast, allocation-free apply (fp32, or int16 / int8 storage) in Rust.
+
+Shapes: ``R`` is ``(n_act, n_meas)``; measurement vectors are the valid pixels of the x then y
+normalised-difference maps (``Simulator.to_vector``); coefficients are radians per influence
+function.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _native
+from .config import Config
+from .simulator import Simulator
+
+__all__ = ["Mvm"]
+
+
+class Mvm:
+    """Matrix-vector-multiply reconstructor ``c_hat = R s``."""
+
+    name = "MVM"
+
+    def __init__(self, native: Any, config: Config, simulator: Simulator | None = None) -> None:
+        self._m = native
+        self.config = config
+        self._sim = simulator
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def calibrate(
+        cls,
+        simulator: Simulator,
+        photons: float | None | str = "config",
+        seed: int = 0,
+        n_val: int = 1000,
+        rms_range: tuple[float, float] | None = None,
+        alphas: ArrayLike | None = None,
+    ) -> Mvm:
+        """Interaction matrix (noiseless push-pull of ``config.push_rad``) and the alpha with the
+        lowest mean squared coefficient error on ``n_val`` random DM shapes (coefficients
+        ``N(0, sigma^2)``, sigma log-uniform in ``rms_range``) measured with ``photons``.
+
+        Defaults follow the paper: 20 alphas log-spaced over 1e-5..1e5, RMS below 0.3 rad (all
+        RMS up to 5 rad for beta = 0), the configured photon noise."""
+        if not isinstance(simulator, Simulator):
+            raise ValueError(f"`simulator` must be an nlwfs.Simulator, got {type(simulator)}")
+        cfg = simulator.config
+        ph = cfg.photons if photons == "config" else photons
+        if ph is not None and not (np.isfinite(float(ph)) and float(ph) > 0):
+            raise ValueError(f"`photons` must be > 0 or None, got {photons!r}")
+        if isinstance(seed, bool) or int(seed) < 0:
+            raise ValueError(f"`seed` must be a non-negative integer, got {seed!r}")
+        if int(n_val) < 1:
+            raise ValueError(f"`n_val` must be >= 1, got {n_val!r}")
+        lo, hi = rms_range if rms_range is not None else (0.003, 5.0 if cfg.beta == 0 else 0.3)
+        if not (0 < lo <= hi):
+            raise ValueError(f"`rms_range` must satisfy 0 < lo <= hi, got {rms_range!r}")
+        al = None
+        if alphas is not None:
+            al = [float(a) for a in np.asarray(alphas, dtype=float).ravel()]
+            if not al or any(not np.isfinite(a) or a < 0 for a in al):
+                raise ValueError("`alphas` must be finite non-negative numbers")
+        native = _native.Mvm.calibrate(
+            simulator._sim,
+            None if ph is None else float(ph),
+            int(seed),
+            int(n_val),
+            float(lo),
+            float(hi),
+            float(cfg.push_rad),
+            al,
+        )
+        return cls(native, cfg, simulator)
+
+    @classmethod
+    def from_interaction_matrix(cls, a: ArrayLike, alpha: float, config: Config) -> Mvm:
+        """An MVM from a given interaction matrix ``(n_meas, n_act)`` and alpha."""
+        arr = np.ascontiguousarray(a, dtype=np.float32)
+        if arr.ndim != 2 or not np.all(np.isfinite(arr)):
+            raise ValueError("`a` must be a finite 2-D (n_meas, n_act) array")
+        return cls(
+            _native.Mvm.from_interaction_matrix(arr, float(alpha), config.core_json()), config
+        )
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        config: Config | None = None,
+        precision: str = "fp32",
+        threads: int = 1,
+    ) -> Mvm:
+        """Load a saved MVM. With ``config``, a file calibrated for another system is refused
+        (``ValueError`` naming the differing fields). ``precision``: 'fp32', 'int16' (within
+        ~1e-4 of fp32) or 'int8' (fastest, ~5 % error); ``threads``: 1 or 2 (a persistent worker
+        thread computes half the rows)."""
+        p = os.fspath(path)
+        if not os.path.exists(p):
+            raise FileNotFoundError(f"no MVM file at {p}")
+        native = _native.Mvm.load(
+            p, None if config is None else config.core_json(), precision, int(threads)
+        )
+        stored = native.config_json
+        cfg = config if config is not None else (Config.from_json(stored) if stored else None)
+        if cfg is None:
+            raise ValueError(f"{p} records no config")
+        return cls(native, cfg)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Save R, A, alpha, the sweep and the config (safetensors with metadata)."""
+        self._m.save(os.fspath(path))
+
+    # -- properties ---------------------------------------------------------------------------
+    @property
+    def alpha(self) -> float:
+        return self._m.alpha
+
+    @property
+    def matrix(self) -> NDArray[np.float32]:
+        """The reconstruction matrix R, ``(n_act, n_meas)`` float32."""
+        return self._m.matrix
+
+    @property
+    def interaction_matrix(self) -> NDArray[np.float64]:
+        """The interaction matrix A, ``(n_meas, n_act)`` (per radian)."""
+        return self._m.interaction_matrix
+
+    @property
+    def sweep(self) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """``(alphas, mse)`` of the calibration sweep (rad^2), or None."""
+        s = self._m.sweep
+        return None if s is None else (np.asarray(s[0]), np.asarray(s[1]))
+
+    @property
+    def num_actuators(self) -> int:
+        return self._m.num_actuators
+
+    @property
+    def num_measurements(self) -> int:
+        return self._m.num_measurements
+
+    @property
+    def precision(self) -> str:
+        return self._m.precision
+
+    @property
+    def config_hash(self) -> str:
+        return self.config.hash()
+
+    def __repr__(self) -> str:
+        return (
+            f"Mvm({self.num_actuators} x {self.num_measurements}, alpha={self.alpha:.3g}, "
+            f"{self.precision})"
+        )
+
+    # -- reconstruction -----------------------------------------------------------------------
+    def _vectors(self, s: ArrayLike, batch: bool) -> NDArray[np.float32]:
+        a = np.asarray(s)
+        nm = self.num_measurements
+        m = self.config.output_pixels
+        if a.dtype.kind not in "fiu":
+            raise ValueError(f"measurements must be numeric, got dtype {a.dtype}")
+        single = (nm,) if not batch else None
+        if batch:
+            if a.ndim == 2 and a.shape[1] == nm:
+                v = a
+            elif a.ndim == 4 and a.shape[1:] == (2, m, m):
+                v = self._simulator().to_vector(a)
+            else:
+                raise ValueError(
+                    f"expected (B, {nm}) vectors or (B, 2, {m}, {m}) maps, got {a.shape}"
+                )
+        else:
+            if a.shape == single:
+                v = a
+            elif a.shape == (2, m, m):
+                v = self._simulator().to_vector(a)
+            else:
+                raise ValueError(f"expected a ({nm},) vector or a (2, {m}, {m}) map, got {a.shape}")
+        v = np.ascontiguousarray(v, dtype=np.float32)
+        if not np.all(np.isfinite(v)):
+            raise ValueError("measurements contain NaN or infinite values")
+        return v
+
+    def _simulator(self) -> Simulator:
+        if self._sim is None:
+            self._sim = Simulator(self.config)
+        return self._sim
+
+    def reconstruct(self, s: ArrayLike) -> NDArray[np.float32]:
+        """``c_hat = R s`` for one frame: a ``(n_meas,)`` vector or a ``(2, m, m)`` map."""
+        return self._m.apply(self._vectors(s, batch=False))[0]
+
+    def reconstruct_batch(self, s: ArrayLike) -> NDArray[np.float32]:
+        """``c_hat`` ``(B, n_act)`` for ``(B, n_meas)`` vectors or ``(B, 2, m, m)`` maps."""
+        return self._m.apply(self._vectors(s, batch=True))
+
+    def _native_loop_reconstructor(self, config: Config) -> tuple[str, Any]:
+        if config.sensor_hash() != self.config.sensor_hash():
+            raise ValueError(
+                "this MVM was calibrated for another sensor/DM/noise configuration "
+                f"(sensor hash {self.config.sensor_hash()} vs {config.sensor_hash()})"
+            )
+        return "mvm", self._m

@@ -1,0 +1,128 @@
+"""nlwfs.Mvm: calibration, reconstruction, persistence, reduced precision, bad input."""
+
+import nlwfs
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return nlwfs.Config.preset(
+        "paper", pupil_pixels=64, output_pixels=16, actuators_across=8, filter_halfwidth_lod=16
+    )
+
+
+@pytest.fixture(scope="module")
+def sim(cfg):
+    return nlwfs.Simulator(cfg)
+
+
+@pytest.fixture(scope="module")
+def mvm(sim):
+    return nlwfs.Mvm.calibrate(sim, seed=0, n_val=300)
+
+
+def test_calibration_contract(sim, mvm):
+    assert mvm.matrix.shape == (sim.num_actuators, sim.num_measurements)
+    assert mvm.matrix.dtype == np.float32
+    assert mvm.interaction_matrix.shape == (sim.num_measurements, sim.num_actuators)
+    alphas, mse = mvm.sweep
+    assert (
+        len(alphas) == 20 and alphas[0] == pytest.approx(1e-5) and alphas[-1] == pytest.approx(1e5)
+    )
+    assert mvm.alpha == pytest.approx(alphas[np.argmin(mse)])
+
+
+def test_matrix_is_the_tikhonov_inverse(mvm):
+    a = mvm.interaction_matrix
+    r = np.linalg.solve(a.T @ a + mvm.alpha * np.eye(a.shape[1]), a.T)
+    np.testing.assert_allclose(mvm.matrix, r, rtol=1e-3, atol=1e-4 * np.abs(r).max())
+
+
+def test_interaction_matrix_is_the_push_pull_response(sim, mvm):
+    i = sim.num_actuators // 2
+    e = np.zeros(sim.num_actuators)
+    e[i] = 0.3
+    col = (sim.to_vector(sim.measure(e)) - sim.to_vector(sim.measure(-e))) / 0.6
+    np.testing.assert_allclose(mvm.interaction_matrix[:, i], col, atol=1e-5)
+
+
+def test_reconstruct_map_vector_and_batch_agree(sim, mvm):
+    rng = np.random.default_rng(3)
+    c = rng.normal(0, 0.05, (4, sim.num_actuators))
+    maps = sim.measure_batch(c)
+    vecs = sim.to_vector(maps)
+    b = mvm.reconstruct_batch(maps)
+    np.testing.assert_allclose(b, mvm.reconstruct_batch(vecs), atol=1e-6)
+    np.testing.assert_allclose(b[1], mvm.reconstruct(maps[1]), atol=1e-6)
+    np.testing.assert_allclose(b[1], mvm.matrix @ vecs[1], rtol=1e-4, atol=1e-5)
+
+
+def test_linear_regime_phase_is_recovered(sim, mvm):
+    # In phase space (the coefficients of near-invisible waffle modes do not matter).
+    rng = np.random.default_rng(4)
+    c = rng.normal(0, 0.05, sim.num_actuators)
+    c_hat = mvm.reconstruct(sim.measure(c))
+    m = sim.pupil_mask
+    err = sim.dm_phase(c - c_hat)[m]
+    ph = sim.dm_phase(c)[m]
+    # The sensor is blind to piston: compare piston-removed phases.
+    assert (err - err.mean()).std() < 0.2 * (ph - ph.mean()).std()
+
+
+def test_save_load_round_trip_and_refusal(tmp_path, cfg, mvm):
+    p = tmp_path / "mvm.safetensors"
+    mvm.save(p)
+    back = nlwfs.Mvm.load(p, config=cfg)
+    assert back.matrix.tobytes() == mvm.matrix.tobytes()
+    assert back.alpha == mvm.alpha
+    assert nlwfs.Mvm.load(p).config.core_json() == cfg.core_json()
+    with pytest.raises(ValueError, match="beta"):
+        nlwfs.Mvm.load(p, config=cfg.replace(beta=1.0))
+    with pytest.raises(FileNotFoundError):
+        nlwfs.Mvm.load(tmp_path / "missing.safetensors")
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(p.read_bytes()[:1000])
+    with pytest.raises(ValueError):
+        nlwfs.Mvm.load(bad)
+
+
+def test_int16_within_budget(tmp_path, sim, mvm):
+    p = tmp_path / "mvm.safetensors"
+    mvm.save(p)
+    i16 = nlwfs.Mvm.load(p, precision="int16")
+    assert i16.precision == "int16"
+    rng = np.random.default_rng(5)
+    s = sim.to_vector(
+        sim.measure_batch(rng.normal(0, 0.1, (16, sim.num_actuators)), photons=1e6, seed=1)
+    )
+    a, b = mvm.reconstruct_batch(s), i16.reconstruct_batch(s)
+    assert np.linalg.norm(a - b) / np.linalg.norm(a) <= 1e-3
+    with pytest.raises(ValueError):
+        nlwfs.Mvm.load(p, precision="int4")
+
+
+def test_bad_input(sim, mvm):
+    with pytest.raises(ValueError):
+        mvm.reconstruct(np.zeros(7))
+    v = np.zeros(sim.num_measurements)
+    v[3] = np.nan
+    with pytest.raises(ValueError):
+        mvm.reconstruct(v)
+    with pytest.raises(ValueError):
+        mvm.reconstruct_batch(np.zeros((2, 5)))
+    with pytest.raises(ValueError):
+        nlwfs.Mvm.calibrate(sim, n_val=0)
+    with pytest.raises(ValueError):
+        nlwfs.Mvm.calibrate(sim, photons=-1)
+
+
+def test_mvm_for_another_sensor_is_refused_in_the_loop(cfg, mvm):
+    with pytest.raises(ValueError, match="sensor"):
+        nlwfs.closed_loop(cfg.replace(beta=1.0), mvm, runs=1, progress=False)
+
+
+def test_mvm_closes_the_loop(cfg, mvm):
+    c = cfg.replace(iterations=60, r0_m=0.2, wind_ms=5.0)
+    closed = nlwfs.closed_loop(c, mvm, runs=2, seed=2, progress=False)
+    assert closed.strehl[:, -20:].mean() > 3 * closed.strehl[:, 0].mean()
