@@ -47,13 +47,11 @@ def main() -> None:
     mvm = nlwfs.Mvm.calibrate(sim, seed=a.seed)
     t_cal = time.perf_counter() - t0
     print(f"{sim}\nMVM calibrated in {t_cal:.1f} s: alpha = {mvm.alpha:.4g} (paper rule)")
-    paper = PAPER_MVM.get(round(a.beta, 6), PAPER_MVM.get(a.beta, {}))
     paper = {k: v for k, v in PAPER_MVM.items() if abs(k - a.beta) < 1e-9}
     paper = next(iter(paper.values()), {})
     rows = []
-    print(
-        f"\n{'r0 (cm)':>8} {'v (m/s)':>8} {'nlwfs MVM (%)':>16} {'paper MVM (%)':>15} {'ms/iter':>8}"
-    )
+    head = ("r0 (cm)", "v (m/s)", "nlwfs MVM (%)", "paper MVM (%)", "ms/iter")
+    print("\n{:>8} {:>8} {:>16} {:>15} {:>8}".format(*head))
     for r0 in a.r0:
         for v in a.wind:
             cfg = base.replace(r0_m=r0 / 100, wind_ms=v)

@@ -62,9 +62,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         c = rng.normal(0.0, r, (frames, sim.num_actuators))
         clean = sim.to_vector(sim.measure_batch(c))
         noisy = sim.to_vector(sim.measure_batch(c, photons=cfg.photons, seed=args.seed + k))
-        print(
-            f"{r:16.3f} {np.sqrt((clean**2).mean()):11.4f} {np.sqrt(((noisy - clean) ** 2).mean()):10.4f}"
-        )
+        sig = np.sqrt((clean**2).mean())
+        noise = np.sqrt(((noisy - clean) ** 2).mean())
+        print(f"{r:16.3f} {sig:11.4f} {noise:10.4f}")
     dt = time.perf_counter() - t0
     n = 2 * frames * len(rms)
     print(f"{n} frames in {dt:.2f} s ({1e3 * dt / n:.2f} ms per frame, all cores)")
