@@ -236,7 +236,15 @@ kernels::dispatched! {
                 }
                 let kr = &k.values[(r * s + c0 - p.col0) as usize..(r * s + c1 - p.col0) as usize];
                 let orow = &mut out[(row * n + c0) as usize..(row * n + c1) as usize];
-                for (o, v) in orow.iter_mut().zip(kr) {
+                // Spans are whole multiples of 8 except where clipped at the grid edge.
+                let mut o8 = orow.chunks_exact_mut(8);
+                let mut k8 = kr.chunks_exact(8);
+                for (o, v) in (&mut o8).zip(&mut k8) {
+                    for j in 0..8 {
+                        o[j] += c * v[j];
+                    }
+                }
+                for (o, v) in o8.into_remainder().iter_mut().zip(k8.remainder()) {
                     *o += c * *v;
                 }
             }

@@ -86,11 +86,12 @@ pub fn poisson<R: Rng + ?Sized>(rng: &mut R, lam: f64) -> f64 {
             }
         }
     }
-    // PTRS; the logarithms are only needed on the (rare) slow path.
+    // PTRS; the logarithms are only needed on the (rare) slow path, and folded into two.
     let slam = lam.sqrt();
     let b = 0.931 + 2.53 * slam;
     let a = -0.059 + 0.02483 * b;
     let vr = 0.9277 - 3.6224 / (b - 2.0);
+    let mut loglam = f64::NAN;
     loop {
         let u = uniform(rng) - 0.5;
         let v = uniform(rng);
@@ -102,10 +103,11 @@ pub fn poisson<R: Rng + ?Sized>(rng: &mut R, lam: f64) -> f64 {
         if k < 0.0 || (us < 0.013 && v > us) {
             continue;
         }
+        if loglam.is_nan() {
+            loglam = lam.ln();
+        }
         let invalpha = 1.1239 + 1.1328 / (b - 3.4);
-        if v.ln() + invalpha.ln() - (a / (us * us) + b).ln()
-            <= -lam + k * lam.ln() - log_factorial(k)
-        {
+        if (v * invalpha / (a / (us * us) + b)).ln() <= -lam + k * loglam - log_factorial(k) {
             return k;
         }
     }
