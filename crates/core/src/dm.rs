@@ -207,6 +207,20 @@ impl DeformableMirror {
     }
 }
 
+/// `out += c * patch` for a `S x S` patch lying wholly inside the `n x n` grid.
+#[inline(always)]
+fn add_fixed<const S: usize>(n: usize, p: &Placement, c: f32, values: &[f32], out: &mut [f32]) {
+    let (r0, c0) = (p.row0 as usize, p.col0 as usize);
+    for (r, krow) in values.chunks_exact(S).enumerate().take(S) {
+        let start = (r0 + r) * n + c0;
+        let orow: &mut [f32; S] = (&mut out[start..start + S]).try_into().expect("row");
+        let krow: &[f32; S] = krow.try_into().expect("row");
+        for j in 0..S {
+            orow[j] += c * krow[j];
+        }
+    }
+}
+
 kernels::dispatched! {
     /// Add `c_i * patch_i` for every actuator, row by row over each patch's nonzero span.
     fn add_patches(
@@ -223,6 +237,13 @@ kernels::dispatched! {
             }
             let k = &kernels[p.kernel];
             let s = k.size as isize;
+            let interior = p.row0 >= 0 && p.col0 >= 0 && p.row0 + s <= n && p.col0 + s <= n;
+            if interior && k.size == 56 {
+                // The common case (8 pixels per pitch, 3-pitch cut-off): whole fixed-width rows,
+                // zeros included, so that each row is seven unrolled vector operations.
+                add_fixed::<56>(n as usize, p, c, &k.values, out);
+                continue;
+            }
             for r in 0..s {
                 let row = p.row0 + r;
                 if row < 0 || row >= n {
