@@ -29,9 +29,7 @@
 //! cache level holding it.
 
 // AVX-512 intrinsics and `target_feature(enable = "avx512*")` are stable since Rust 1.89, the
-// workspace declares `rust-version = 1.85`: building this module needs rustc >= 1.89 (see the
-// report; the workspace MSRV should be raised to 1.89).
-#![allow(clippy::incompatible_msrv)]
+// workspace's minimum Rust version.
 
 use crate::error::{Error, Result};
 use std::cell::UnsafeCell;
