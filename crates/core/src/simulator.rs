@@ -220,7 +220,7 @@ impl Simulator {
     ) -> Result<()> {
         let na = self.num_actuators();
         let ml = self.map_len();
-        if coeffs.len() % na != 0 {
+        if !coeffs.len().is_multiple_of(na) {
             return Err(Error::shape(
                 "coeffs",
                 format!("B x {na}"),

@@ -1219,13 +1219,13 @@ impl Inner {
                 }
                 std::hint::spin_loop();
                 spins = spins.wrapping_add(1);
-                if spins % 4096 == 0 {
+                if spins.is_multiple_of(4096) {
                     // Every ~10-20 us of spinning, give the core away if anything else is
                     // runnable on it (a no-op on an idle machine): on an oversubscribed machine
                     // a spinning worker would otherwise steal time from the caller.
                     std::thread::yield_now();
                 }
-                if spins % 256 == 0 && t0.elapsed() >= self.spin {
+                if spins.is_multiple_of(256) && t0.elapsed() >= self.spin {
                     self.sleeping.store(true, Ordering::SeqCst);
                     if self.seq.load(Ordering::SeqCst) == last && !self.stop.load(Ordering::SeqCst)
                     {
@@ -1309,7 +1309,7 @@ impl CallGuard<'_> {
         while self.inner.worker_done.load(Ordering::Acquire) < claimed {
             std::hint::spin_loop();
             spins = spins.wrapping_add(1);
-            if spins % 64 == 0 && t0.elapsed() > Duration::from_micros(50) {
+            if spins.is_multiple_of(64) && t0.elapsed() > Duration::from_micros(50) {
                 if self.worker.is_none_or(|h| h.is_finished()) {
                     // The worker died inside a block (a bug): do not wait forever.
                     return Err(Error::value("threads", "the MVM worker thread has exited"));
