@@ -90,7 +90,9 @@ impl DeformableMirror {
             let row0 = (py - r_pix).ceil() as isize;
             let fx = px - col0 as f64;
             let fy = py - row0 as f64;
-            let size = (2.0 * r_pix).floor() as usize + 2;
+            // Patch side rounded up to a multiple of 8 so that patch rows are whole SIMD vectors
+            // (the extra values are zeros).
+            let size = ((2.0 * r_pix).floor() as usize + 2).div_ceil(8) * 8;
             let found = keys
                 .iter()
                 .position(|&(kx, ky)| (kx - fx).abs() < 1e-9 && (ky - fy).abs() < 1e-9);
@@ -207,14 +209,17 @@ impl DeformableMirror {
     }
 }
 
-/// `out += c * patch` for a `S x S` patch lying wholly inside the `n x n` grid.
+/// `out += c * patch` for a `S x S` patch whose columns lie inside the `n x n` grid (rows
+/// outside the grid are skipped).
 #[inline(always)]
 fn add_fixed<const S: usize>(n: usize, p: &Placement, c: f32, values: &[f32], out: &mut [f32]) {
-    let (r0, c0) = (p.row0 as usize, p.col0 as usize);
-    for (r, krow) in values.chunks_exact(S).enumerate().take(S) {
-        let start = (r0 + r) * n + c0;
+    let c0 = p.col0 as usize;
+    let r_lo = (-p.row0).max(0) as usize;
+    let r_hi = (n as isize - p.row0).clamp(0, S as isize) as usize;
+    for r in r_lo..r_hi {
+        let start = (p.row0 + r as isize) as usize * n + c0;
         let orow: &mut [f32; S] = (&mut out[start..start + S]).try_into().expect("row");
-        let krow: &[f32; S] = krow.try_into().expect("row");
+        let krow: &[f32; S] = values[r * S..(r + 1) * S].try_into().expect("row");
         for j in 0..S {
             orow[j] += c * krow[j];
         }
@@ -237,7 +242,7 @@ kernels::dispatched! {
             }
             let k = &kernels[p.kernel];
             let s = k.size as isize;
-            let interior = p.row0 >= 0 && p.col0 >= 0 && p.row0 + s <= n && p.col0 + s <= n;
+            let interior = p.col0 >= 0 && p.col0 + s <= n;
             if interior && k.size == 56 {
                 // The common case (8 pixels per pitch, 3-pitch cut-off): whole fixed-width rows,
                 // zeros included, so that each row is seven unrolled vector operations.
