@@ -10,7 +10,9 @@
 //! [`CnnForward::forward`] performs no heap allocation. Activations are kept channels-last with
 //! a one-pixel zero border (`[h + 2][w + 2][c]`); the 3x3 convolutions are direct (no im2col)
 //! and vectorised over the 32 output channels, with weights repacked to `[ky][kx][cin][cout]`.
-//! The kernels are compiled three times (portable, AVX2+FMA, AVX-512) and picked at run time.
+//! Three kernel sets, picked at run time ([`CnnIsa::detect`]): portable (auto-vectorised, no
+//! FMA), AVX2+FMA and AVX-512 intrinsics (`cnn/x86.rs`: blocks of 2 resp. 8 output pixels
+//! with their 32-channel accumulators in registers). They agree within float rounding.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -541,7 +543,7 @@ impl CnnForward {
         let h = feature_size(n);
         let np = n + 2;
         let m = &self.model;
-        conv3x3::<Plain, 2, IN_CHANNELS>(
+        conv3x3::<Plain, 1, IN_CHANNELS>(
             &self.x0,
             np,
             1,
@@ -550,9 +552,9 @@ impl CnnForward {
             &mut self.a,
             n,
         );
-        conv3x3::<Plain, 2, CHANNELS>(&self.a, np, 1, &m.conv_w[1], &m.conv_b[1], &mut self.b, n);
-        conv3x3::<Plain, 2, CHANNELS>(&self.b, np, 2, &m.conv_w[2], &m.conv_b[2], &mut self.c, h);
-        conv3x3::<Plain, 2, CHANNELS>(
+        conv3x3::<Plain, 1, CHANNELS>(&self.a, np, 1, &m.conv_w[1], &m.conv_b[1], &mut self.b, n);
+        conv3x3::<Plain, 1, CHANNELS>(&self.b, np, 2, &m.conv_w[2], &m.conv_b[2], &mut self.c, h);
+        conv3x3::<Plain, 1, CHANNELS>(
             &self.c,
             h + 2,
             1,
@@ -561,7 +563,7 @@ impl CnnForward {
             &mut self.d,
             h,
         );
-        conv3x3::<Plain, 2, CHANNELS>(
+        conv3x3::<Plain, 1, CHANNELS>(
             &self.d,
             h + 2,
             1,
@@ -788,8 +790,7 @@ fn conv_block<F: Madd, const P: usize, const CIN: usize>(
 }
 
 /// Writes a model with random weights (uniform, Glorot-like scale) in the export format, with
-/// a consistent metadata set; for tests and benchmarks. `overrides` replaces metadata values
-/// (`None` removes the key) after the defaults are set.
+/// a consistent metadata set (mirroring `export.py`); for tests and benchmarks.
 pub fn write_random_model(
     path: impl AsRef<Path>,
     n: usize,
@@ -810,8 +811,8 @@ pub fn write_random_model(
 pub type RawTensor = (String, Dtype, Vec<usize>, Vec<u8>);
 
 /// Bytes of a random model file (see [`write_random_model`]). `meta_overrides` replaces
-/// (`Some`) or removes (`None`) metadata keys; `tensor_overrides` replaces or adds tensors
-/// (an empty shape with an empty name-match removes nothing).
+/// (`Some`) or removes (`None`) metadata keys; `tensor_overrides` replaces tensors of the same
+/// name or adds new ones (for loader tests).
 pub fn random_model_bytes(
     n: usize,
     num_modes: usize,

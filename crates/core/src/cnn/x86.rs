@@ -5,9 +5,7 @@
 //! per input channel and reused by the `P` pixels). AVX2: P = 2 (8 accumulators + 4 weights),
 //! AVX-512: P = 8 (16 accumulators + 2 weights).
 
-// AVX-512 intrinsics and `target_feature(enable = "avx512*")` are stable since Rust 1.89 (as in
-// `mvm::kernels`); the workspace declares rust-version 1.85.
-#![allow(clippy::incompatible_msrv)]
+// AVX-512 intrinsics and `target_feature(enable = "avx512*")` need Rust >= 1.89 (the MSRV).
 
 use std::arch::x86_64::*;
 
