@@ -209,6 +209,33 @@ impl DeformableMirror {
     }
 }
 
+/// Row `r` of patch `p`, clipped to its nonzero span and to the `n x n` grid: the index ranges
+/// into the kernel values and into the grid, or `None` when nothing is left.
+#[inline(always)]
+fn clipped_row(
+    n: usize,
+    p: &Placement,
+    k: &Kernel,
+    r: usize,
+) -> Option<(std::ops::Range<usize>, std::ops::Range<usize>)> {
+    let n = n as isize;
+    let row = p.row0 + r as isize;
+    if row < 0 || row >= n {
+        return None;
+    }
+    let (a, b) = k.spans[r];
+    let c0 = (p.col0 + a as isize).max(0);
+    let c1 = (p.col0 + b as isize).min(n);
+    if c1 <= c0 {
+        return None;
+    }
+    let base = (r * k.size) as isize - p.col0;
+    Some((
+        (base + c0) as usize..(base + c1) as usize,
+        (row * n + c0) as usize..(row * n + c1) as usize,
+    ))
+}
+
 /// `out += c * patch` for a `S x S` patch whose columns lie inside the `n x n` grid (rows
 /// outside the grid are skipped).
 #[inline(always)]
@@ -249,19 +276,12 @@ kernels::dispatched! {
                 add_fixed::<56>(n as usize, p, c, &k.values, out);
                 continue;
             }
-            for r in 0..s {
-                let row = p.row0 + r;
-                if row < 0 || row >= n {
+            for r in 0..k.size {
+                let Some((kr, g)) = clipped_row(n as usize, p, k, r) else {
                     continue;
-                }
-                let (a, b) = k.spans[r as usize];
-                let c0 = (p.col0 + a as isize).max(0);
-                let c1 = (p.col0 + b as isize).min(n);
-                if c1 <= c0 {
-                    continue;
-                }
-                let kr = &k.values[(r * s + c0 - p.col0) as usize..(r * s + c1 - p.col0) as usize];
-                let orow = &mut out[(row * n + c0) as usize..(row * n + c1) as usize];
+                };
+                let kr = &k.values[kr];
+                let orow = &mut out[g];
                 // Spans are whole multiples of 8 except where clipped at the grid edge.
                 let mut o8 = orow.chunks_exact_mut(8);
                 let mut k8 = kr.chunks_exact(8);
@@ -288,25 +308,15 @@ kernels::dispatched! {
         weight: &[f32],
         out: &mut [f32],
     ) {
-        let n = n as isize;
         for (p, o) in placements.iter().zip(out.iter_mut()) {
             let k = &kernels[p.kernel];
-            let s = k.size as isize;
             let mut acc = 0f32;
-            for r in 0..s {
-                let row = p.row0 + r;
-                if row < 0 || row >= n {
+            for r in 0..k.size {
+                let Some((kr, g)) = clipped_row(n, p, k, r) else {
                     continue;
-                }
-                let (a, b) = k.spans[r as usize];
-                let c0 = (p.col0 + a as isize).max(0);
-                let c1 = (p.col0 + b as isize).min(n);
-                if c1 <= c0 {
-                    continue;
-                }
-                let kr = &k.values[(r * s + c0 - p.col0) as usize..(r * s + c1 - p.col0) as usize];
-                let lo = (row * n + c0) as usize;
-                let hi = (row * n + c1) as usize;
+                };
+                let kr = &k.values[kr];
+                let (lo, hi) = (g.start, g.end);
                 let mut part = 0f32;
                 for ((v, ph), w) in kr.iter().zip(&phase[lo..hi]).zip(&weight[lo..hi]) {
                     part += *v * *ph * *w;

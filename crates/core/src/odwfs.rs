@@ -310,10 +310,10 @@ impl Odwfs {
         }
     }
 
-    /// Stage 2 for one direction: `src` holds the focal field with rows along the direction
-    /// *orthogonal* to the filter (rows indexed by the filter coordinate, columns by the other).
-    /// Writes `|E+|^2` and `|E-|^2` (fractions of the light) into `out_p`, `out_m` (`n_out^2`,
-    /// `[row = y][col = x]`); `transpose_out` is true for the y direction.
+    /// Stage 2 for one direction. `src_is_ft`: the x direction, reading `ws.ft` (`[u][v]`);
+    /// otherwise the y direction, reading `ws.f` (`[v][u]`). Rows are indexed by the filter
+    /// coordinate. Writes `|E+|^2` and `|E-|^2` (fractions of the light) into `out_p`, `out_m`
+    /// (`n_out^2`, `[row = y][col = x]`).
     fn direction(
         &self,
         src_is_ft: bool,
