@@ -10,7 +10,6 @@
 
 pub mod atmosphere;
 pub mod closed_loop;
-#[cfg(feature = "wip-cnn")]
 pub mod cnn;
 pub mod config;
 pub mod dm;

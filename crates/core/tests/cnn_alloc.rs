@@ -1,5 +1,4 @@
 //! `CnnForward::forward` performs no heap allocation (counting global allocator).
-#![cfg(feature = "wip-cnn")]
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};

@@ -291,7 +291,7 @@ fn cnn_exported_quick_model() {
     assert!(err <= 1e-5 * scale, "err {err:e} scale {scale}");
 }
 
-/// `cargo test -p nlwfs-core --features wip-cnn --release cnn_latency -- --ignored --nocapture`
+/// `cargo test -p nlwfs-core --release cnn_latency -- --ignored --nocapture`
 #[test]
 #[ignore]
 fn cnn_latency_paper_size() {
