@@ -8,6 +8,7 @@ from . import _native
 from .closed_loop import LoopResult, closed_loop
 from .config import PRESETS, Config
 from .mvm import Mvm
+from .reconstructor import Reconstructor
 from .simulator import Simulator
 
 __version__ = _native.__version__
@@ -17,6 +18,7 @@ __all__ = [
     "LoopResult",
     "Mvm",
     "PRESETS",
+    "Reconstructor",
     "Simulator",
     "__version__",
     "closed_loop",

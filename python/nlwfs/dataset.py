@@ -6,7 +6,12 @@ training and validation. For sample ``i`` of a set made with ``seed``:
 - a standard deviation ``sigma_i`` is drawn log-uniform in ``rms_range`` (0.003 to 5 rad);
 - every actuator coefficient is drawn from N(0, sigma_i^2) (``coefficients``, float32 ``(M,)``);
 - the measurement ``(2, m, m)`` float32 is ``Simulator.measure_batch`` of those coefficients with
-  the configured photon noise, noise stream ``i`` of ``seed``.
+  the configured photon noise, noise stream ``i`` of ``seed``;
+- optionally (``highorder``, off by default and in the paper), a random fraction of the samples
+  also carries turbulence the DM cannot fit (:func:`highorder_phase`: a von Karman screen with
+  the spatial frequencies below the DM's cut-off removed) added to the DM phase before the
+  sensor; the target stays the DM coefficients. A closed loop's residual is dominated by exactly
+  that fitting error, which a CNN trained on DM shapes alone never sees (see the README).
 
 :func:`random_coefficients` is the one place where ``sigma_i`` and the coefficients are drawn. It
 seeds a generator per sample from ``SeedSequence([seed, i])``, so a sample depends on
@@ -79,6 +84,8 @@ from .config import Config
 
 __all__ = [
     "DEFAULT_RMS_RANGE",
+    "check_highorder",
+    "highorder_phase",
     "VAL_FRACTION",
     "Dataset",
     "LazyArray",
@@ -104,6 +111,7 @@ _INNER_BYTES = 256 * 1024  # target size of an inner (read) chunk
 _MAX_CHUNK_BYTES = 256 * 1024 * 1024  # a chunk's measurements in memory
 _MAX_IN_FLIGHT_BYTES = 256 * 1024 * 1024  # all workers' chunks (RSS is about 3x this + 100 MB)
 _MAX_SEED = 2**32 - 1  # (seed, i) -> SeedSequence entropy stays one-to-one
+_HIGHORDER_KEY = 1  # third SeedSequence word of the high-order screen draws
 
 
 # -- per-sample draws ---------------------------------------------------------------------------
@@ -191,6 +199,85 @@ def split_indices(
     return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
 
 
+def check_highorder(highorder: Any) -> dict[str, Any] | None:
+    """Validate a ``highorder`` spec: None, or ``{"fraction": f in (0, 1], "r0_range_m": [lo,
+    hi]}`` (Fried parameter at ``config.r0_wavelength_m``, drawn log-uniform per sample)."""
+    if highorder is None:
+        return None
+    if not isinstance(highorder, dict):
+        raise ValueError(f"`highorder` must be None or a dict, got {type(highorder).__name__}")
+    unknown = set(highorder) - {"fraction", "r0_range_m"}
+    if unknown:
+        raise ValueError(f"`highorder` has unknown keys {sorted(unknown)}")
+    try:
+        f = float(highorder.get("fraction", 0.5))
+        lo, hi = (float(v) for v in highorder.get("r0_range_m", (0.05, 0.5)))
+    except (TypeError, ValueError):
+        raise ValueError(f"`highorder` must hold numbers, got {highorder!r}") from None
+    if not 0 < f <= 1:
+        raise ValueError(f"`highorder['fraction']` must be in (0, 1], got {f}")
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+        raise ValueError(f"`highorder['r0_range_m']` must satisfy 0 < lo <= hi, got {(lo, hi)}")
+    return {"fraction": f, "r0_range_m": [lo, hi]}
+
+
+def highorder_phase(
+    config: Config, indices: ArrayLike, seed: int, highorder: dict[str, Any]
+) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    """The turbulence beyond the DM's reach of samples ``indices``: ``(r0 (K,) float64, phase
+    (K, n, n) float32)`` (rad at the sensing wavelength on the pupil grid, 0 outside the pupil
+    and for samples without it, which get r0 = 0).
+
+    Sample ``i`` uses ``PCG64(SeedSequence([seed, i, 1]))`` (a stream the coefficients do not
+    use): a uniform decides membership (``< fraction``), a second one gives r0 log-uniform in
+    ``r0_range_m`` (at ``config.r0_wavelength_m``, scaled by lambda^(6/5)), then ``(2n)^2``
+    complex normals make a von Karman screen (outer scale ``config.outer_scale_m``) on a
+    periodic ``2n x 2n`` grid of which the ``n x n`` corner is kept. Every spatial frequency
+    with both ``|fx|`` and ``|fy|`` below the DM cut-off ``actuators_across / (2 D)`` is
+    removed, leaving what a DM of that pitch cannot fit (the classic fitting-error spectrum).
+    """
+    spec = check_highorder(highorder)
+    if spec is None:
+        raise ValueError("`highorder` must not be None")
+    seed = _check_seed(seed)
+    idx = np.asarray(indices)
+    n = config.pupil_pixels
+    big = 2 * n
+    dx = config.diameter_m / n
+    f = np.fft.fftfreq(big, dx)
+    fc = config.actuators_across / (2.0 * config.diameter_m)
+    f2 = f[:, None] ** 2 + f[None, :] ** 2 + 1.0 / config.outer_scale_m**2
+    shape = f2 ** (-11.0 / 6.0)
+    shape[(np.abs(f)[:, None] < fc) & (np.abs(f)[None, :] < fc)] = 0.0
+    # sqrt(PSD) df without r0: phase = Re(ifft2(c sqrt(0.023 r0^-5/3 shape) df)) big^2.
+    amp = np.sqrt(0.023 * shape) / (big * dx) * big * big
+    mask = _pupil_mask(config)
+    lo, hi = spec["r0_range_m"]
+    log_lo, log_span = math.log(lo), math.log(hi) - math.log(lo)
+    scale = (config.wavelength_m / config.r0_wavelength_m) ** 1.2
+    r0s = np.zeros(idx.size, np.float64)
+    out = np.zeros((idx.size, n, n), np.float32)
+    for k, i in enumerate(idx.tolist()):
+        g = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, i, _HIGHORDER_KEY])))
+        take, u = g.random(2)
+        if take >= spec["fraction"]:
+            continue
+        r0 = math.exp(log_lo + u * log_span)
+        r0s[k] = r0
+        c = g.standard_normal((big, big)) + 1j * g.standard_normal((big, big))
+        ph = np.fft.ifft2(c * amp).real[:n, :n] * (r0 * scale) ** (-5.0 / 6.0)
+        ph = np.where(mask, ph - ph[mask].mean(), 0.0)
+        out[k] = ph
+    return r0s, out
+
+
+def _pupil_mask(config: Config) -> NDArray[np.bool_]:
+    n = config.pupil_pixels
+    x = (np.arange(n) + 0.5) / n - 0.5
+    r2 = x[:, None] ** 2 + x[None, :] ** 2
+    return r2 <= 0.25 * (1 + 1e-12)
+
+
 # -- store metadata -----------------------------------------------------------------------------
 def _read_meta(path: Path) -> dict[str, Any] | None:
     """The dataset attributes of the store at ``path``, or None if it is not an nlwfs dataset."""
@@ -237,7 +324,15 @@ def _inner(chunk_size: int, bytes_per_sample: int) -> int:
 
 def _identity(meta: dict[str, Any]) -> dict[str, Any]:
     """What must agree for a store to be resumed."""
-    keys = ("format_version", "config_hash", "seed", "rms_range", "n_samples", "chunk_size")
+    keys = (
+        "format_version",
+        "config_hash",
+        "seed",
+        "rms_range",
+        "n_samples",
+        "chunk_size",
+        "highorder",
+    )
     return {k: meta.get(k) for k in keys} | {"nlwfs_version": meta.get("nlwfs_version")}
 
 
@@ -273,6 +368,7 @@ def create(
     seed: int = 0,
     rms_range: Sequence[float] = DEFAULT_RMS_RANGE,
     chunk_size: int | None = None,
+    highorder: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Create an empty dataset store at ``path`` (which must not exist, or be an empty
     directory) and return its metadata. The store is built beside ``path`` and renamed into
@@ -289,6 +385,7 @@ def create(
     n_samples = int(n_samples)
     seed = _check_seed(seed)
     lo, hi = _check_rms_range(rms_range)
+    highorder = check_highorder(highorder)
     m = config.output_pixels
     map_bytes = 2 * m * m * 4
     chunk_size = _auto_chunk_size(config) if chunk_size is None else _check_chunk_size(chunk_size)
@@ -308,6 +405,7 @@ def create(
         "sensor_hash": config.sensor_hash(),
         "seed": seed,
         "rms_range": [lo, hi],
+        "highorder": highorder,
         "n_samples": n_samples,
         "chunk_size": chunk_size,
         "num_chunks": -(-n_samples // chunk_size),
@@ -323,7 +421,7 @@ def create(
             "sample i: PCG64(SeedSequence([seed, i])): u = random(); sigma = exp(log lo + u "
             "(log hi - log lo)); coefficients = sigma * standard_normal(num_actuators) as "
             "float32; measurements = Simulator.measure_batch(coefficients, photons, seed, "
-            "first_index=i)"
+            "first_index=i" + (", extra_phase=highorder_phase(...))" if highorder else ")")
         ),
     }
     path = Path(path)
@@ -467,7 +565,14 @@ def generate_chunk(path: str | os.PathLike[str], chunk_index: int, force: bool =
     sigma, coeffs = random_coefficients(
         sim.num_actuators, np.arange(start, stop), meta["seed"], meta["rms_range"]
     )
-    meas = sim.measure_batch(coeffs, photons=meta["photons"], seed=meta["seed"], first_index=start)
+    extra = None
+    if meta.get("highorder"):
+        _, extra = highorder_phase(
+            sim.config, np.arange(start, stop), meta["seed"], meta["highorder"]
+        )
+    meas = sim.measure_batch(
+        coeffs, photons=meta["photons"], seed=meta["seed"], first_index=start, extra_phase=extra
+    )
     _write_chunk_data(p, start, sigma, coeffs, meas)
     for name in _ARRAYS:  # the chunk's shard files (or chunk file, for sigma) and their dirs
         _fsync_tree(p / name / "c" / str(k))
@@ -499,10 +604,11 @@ def _prepare(
     chunk_size: int | None,
     resume: bool,
     overwrite: bool,
+    highorder: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Create the store, or check that the existing one may be resumed; return its metadata."""
     if not path.exists() or (path.is_dir() and not any(path.iterdir())):
-        return create(config, n_samples, path, seed, rms_range, chunk_size)
+        return create(config, n_samples, path, seed, rms_range, chunk_size, highorder)
     meta = _read_meta(path)
     if meta is None:
         raise FileExistsError(
@@ -511,7 +617,7 @@ def _prepare(
         )
     if overwrite:
         shutil.rmtree(path)
-        return create(config, n_samples, path, seed, rms_range, chunk_size)
+        return create(config, n_samples, path, seed, rms_range, chunk_size, highorder)
     from . import __version__
 
     wanted = {
@@ -521,6 +627,7 @@ def _prepare(
         "rms_range": list(_check_rms_range(rms_range)),
         "n_samples": n_samples,
         "chunk_size": meta.get("chunk_size") if chunk_size is None else chunk_size,
+        "highorder": check_highorder(highorder),
         "nlwfs_version": __version__,
     }
     have = _identity(meta)
@@ -564,6 +671,7 @@ def generate(
     overwrite: bool = False,
     progress: bool = True,
     executor: str = "thread",
+    highorder: dict[str, Any] | None = None,
 ) -> Dataset:
     """Generate ``n_samples`` (coefficients, measurement) pairs of ``config`` into the zarr store
     at ``path`` and return it opened (:func:`open`).
@@ -575,6 +683,9 @@ def generate(
     without a completion marker. ``overwrite``: replace an existing nlwfs dataset. An existing
     store with other settings (config, seed, size, ...) is refused without ``overwrite``.
     Memory: about ``workers x 3 x`` one chunk's measurements (``progress`` shows a tqdm bar).
+    ``highorder``: ``{"fraction": f, "r0_range_m": [lo, hi]}`` adds turbulence beyond the DM's
+    reach to a fraction f of the samples (:func:`highorder_phase`); None (default) is the
+    paper's set.
     """
     return _generate(
         config,
@@ -588,6 +699,7 @@ def generate(
         overwrite,
         progress,
         executor,
+        highorder,
     )[0]
 
 
@@ -603,6 +715,7 @@ def _generate(
     overwrite: bool,
     progress: bool,
     executor: str,
+    highorder: dict[str, Any] | None = None,
 ) -> tuple[Dataset, int]:
     """:func:`generate`, also returning the number of samples simulated by this call."""
     if not isinstance(config, Config):
@@ -630,7 +743,9 @@ def _generate(
             f"of measurements in flight (limit {_MAX_IN_FLIGHT_BYTES // 2**20} MiB, to bound "
             "memory); use fewer workers or a smaller chunk_size"
         )
-    meta = _prepare(config, int(n_samples), p, seed, rms_range, chunk_size, resume, overwrite)
+    meta = _prepare(
+        config, int(n_samples), p, seed, rms_range, chunk_size, resume, overwrite, highorder
+    )
     todo = missing_chunks(p)
     cs, n = meta["chunk_size"], meta["n_samples"]
     sizes = {k: min(n, (k + 1) * cs) - k * cs for k in todo}
@@ -854,6 +969,9 @@ def _cmd_generate(args: argparse.Namespace, config_from_args: Callable[..., Conf
         overwrite=args.overwrite,
         progress=not args.no_progress,
         executor=args.executor,
+        highorder=None
+        if args.highorder is None
+        else {"fraction": args.highorder[0], "r0_range_m": list(args.highorder[1:])},
     )
     dt = time.perf_counter() - t0
     md = ds.metadata
@@ -922,6 +1040,14 @@ def add_cli(
         default=list(DEFAULT_RMS_RANGE),
         metavar=("LOW", "HIGH"),
         help="range of the per-sample coefficient RMS in rad (default 0.003 5)",
+    )
+    g.add_argument(
+        "--highorder",
+        type=float,
+        nargs=3,
+        metavar=("FRACTION", "R0_LOW", "R0_HIGH"),
+        help="add turbulence beyond the DM's reach (r0 in m at 550 nm, log-uniform) to this "
+        "fraction of the samples (default: none, as in the paper)",
     )
     g.add_argument("--resume", action="store_true", help="finish an interrupted store")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")

@@ -108,17 +108,24 @@ class Simulator:
         photons: float | None = None,
         seed: int | None = None,
         first_index: int = 0,
+        extra_phase: ArrayLike | None = None,
     ) -> NDArray[np.float32]:
         """Normalised differences ``(B, 2, m, m)`` for ``coeffs`` ``(B, n_act)``, on all cores with
         the GIL released. Sample ``b`` draws its noise from stream ``first_index + b`` of
-        ``seed``, so any split of a batch gives the same bytes."""
+        ``seed``, so any split of a batch gives the same bytes. ``extra_phase`` ``(B, n, n)``
+        (rad), if given, is added to each DM phase before the sensor (e.g. turbulence beyond
+        the DM's reach)."""
         a = np.asarray(coeffs)
         if a.ndim != 2:
             raise ValueError(f"`coeffs` must have shape (B, {self.num_actuators}), got {a.shape}")
         c = _as_f32(a, "coeffs", (a.shape[0], self.num_actuators))
         if isinstance(first_index, bool) or int(first_index) < 0:
             raise ValueError(f"`first_index` must be a non-negative integer, got {first_index!r}")
-        return self._sim.measure_batch(c, _photons(photons), _seed(seed), int(first_index))
+        e = None
+        if extra_phase is not None:
+            n = self.config.pupil_pixels
+            e = _as_f32(extra_phase, "extra_phase", (a.shape[0], n, n))
+        return self._sim.measure_batch(c, _photons(photons), _seed(seed), int(first_index), e)
 
     def to_vector(self, maps: ArrayLike) -> NDArray[np.float32]:
         """Measurement vectors ``(..., num_measurements)`` (valid pixels, x then y) from maps

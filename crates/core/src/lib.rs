@@ -19,6 +19,7 @@ pub mod kernels;
 pub mod mvm;
 pub mod noise;
 pub mod odwfs;
+pub mod reconstructor;
 pub mod simulator;
 pub mod strehl;
 

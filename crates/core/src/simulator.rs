@@ -218,6 +218,20 @@ impl Simulator {
         first_index: u64,
         out: &mut [f32],
     ) -> Result<()> {
+        self.measure_batch_with(coeffs, None, photons, seed, first_index, out)
+    }
+
+    /// [`Simulator::measure_batch`] of the DM shapes plus, for each sample, an extra pupil phase
+    /// (`extra`: `B x n x n` rad, e.g. turbulence the DM cannot fit) added before the sensor.
+    pub fn measure_batch_with(
+        &self,
+        coeffs: &[f32],
+        extra: Option<&[f32]>,
+        photons: Option<f64>,
+        seed: u64,
+        first_index: u64,
+        out: &mut [f32],
+    ) -> Result<()> {
         let na = self.num_actuators();
         let ml = self.map_len();
         if !coeffs.len().is_multiple_of(na) {
@@ -231,6 +245,15 @@ impl Simulator {
         if out.len() != b * ml {
             return Err(Error::shape("out", b * ml, out.len()));
         }
+        let np = self.cfg.pupil_pixels * self.cfg.pupil_pixels;
+        if let Some(e) = extra {
+            if e.len() != b * np {
+                return Err(Error::shape("extra phase", b * np, e.len()));
+            }
+            if e.iter().any(|v| !v.is_finite()) {
+                return Err(Error::NonFinite("extra phase"));
+            }
+        }
         coeffs
             .par_chunks(na)
             .zip(out.par_chunks_mut(ml))
@@ -239,7 +262,19 @@ impl Simulator {
                 || self.workspace(),
                 |ws, (i, (c, o))| {
                     let mut rng = stream_rng(seed, first_index + i as u64);
-                    self.measure_into(c, photons, Some(&mut rng), ws, o)
+                    match extra {
+                        None => self.measure_into(c, photons, Some(&mut rng), ws, o),
+                        Some(e) => {
+                            self.check_coeffs(c)?;
+                            let mut phase = std::mem::take(&mut ws.phase);
+                            self.dm.phase_into(c, &mut phase)?;
+                            let e = &e[i * np..(i + 1) * np];
+                            phase.iter_mut().zip(e).for_each(|(p, &x)| *p += x);
+                            let r = self.measure_phase_into(&phase, photons, Some(&mut rng), ws, o);
+                            ws.phase = phase;
+                            r
+                        }
+                    }
                 },
             )
             .collect::<Result<()>>()

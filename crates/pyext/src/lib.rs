@@ -9,6 +9,9 @@ use nlwfs_core::closed_loop::{
 };
 use nlwfs_core::mvm::{CalibrationOptions, FastMvm, FastMvmOptions, Precision};
 use nlwfs_core::noise::stream_rng;
+use nlwfs_core::reconstructor::{
+    CnnPrecision, MvmWeights, RealtimeReconstructor, ReconstructorSpec,
+};
 use nlwfs_core::{Error, SimConfig};
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{
@@ -16,7 +19,8 @@ use numpy::{
 };
 use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyValueError};
 use pyo3::prelude::*;
-use std::sync::Mutex;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 
 fn to_py(e: Error) -> PyErr {
     match e {
@@ -176,7 +180,7 @@ impl Simulator {
 
     /// Normalised differences `(B, 2, n_out, n_out)` for DM coefficients `(B, n_act)`, on all
     /// cores; sample `b` uses noise stream `first_index + b` of `seed`.
-    #[pyo3(signature = (coeffs, photons=None, seed=0, first_index=0))]
+    #[pyo3(signature = (coeffs, photons=None, seed=0, first_index=0, extra_phase=None))]
     fn measure_batch<'py>(
         &self,
         py: Python<'py>,
@@ -184,6 +188,7 @@ impl Simulator {
         photons: Option<f64>,
         seed: u64,
         first_index: u64,
+        extra_phase: Option<PyReadonlyArrayDyn<'py, f32>>,
     ) -> PyResult<Bound<'py, PyArray4<f32>>> {
         let na = self.sim.num_actuators();
         let shape = coeffs.shape().to_vec();
@@ -195,10 +200,18 @@ impl Simulator {
         let c = slice(&coeffs, "coeffs")?;
         let b = shape[0];
         let no = self.sim.output_pixels();
+        let n = self.sim.pupil_pixels();
+        let extra = match &extra_phase {
+            Some(e) => {
+                check_shape(e, "extra_phase", &[b, n, n])?;
+                Some(slice(e, "extra_phase")?)
+            }
+            None => None,
+        };
         let mut out = vec![0f32; b * self.sim.map_len()];
         py.detach(|| {
             self.sim
-                .measure_batch(c, photons, seed, first_index, &mut out)
+                .measure_batch_with(c, extra, photons, seed, first_index, &mut out)
         })
         .map_err(to_py)?;
         Ok(Array4::from_shape_vec((b, 2, no, no), out)
@@ -453,6 +466,139 @@ impl Mvm {
     }
 }
 
+/// The real-time reconstructor (MVM, CNN or CNN+MVM) of `nlwfs_core::reconstructor`.
+#[pyclass(frozen, name = "Reconstructor", module = "nlwfs._native")]
+struct PyRealtime {
+    spec: ReconstructorSpec,
+    rec: Mutex<RealtimeReconstructor>,
+    metadata: HashMap<String, String>,
+}
+
+#[pymethods]
+impl PyRealtime {
+    /// `n`: image size; `model_path`: an exported CNN (safetensors) or None; `mvm`: an
+    /// `_native.Mvm` or None; `precision`: "fp32" | "int8" (the CNN's); `threads`: 1 or 2.
+    #[new]
+    #[pyo3(signature = (n, model_path, mvm, precision = "fp32", threads = 1))]
+    fn new(
+        py: Python<'_>,
+        n: usize,
+        model_path: Option<std::path::PathBuf>,
+        mvm: Option<Bound<'_, Mvm>>,
+        precision: &str,
+        threads: usize,
+    ) -> PyResult<Self> {
+        let precision = CnnPrecision::parse(precision).map_err(to_py)?;
+        let weights = mvm.map(|m| {
+            let m = m.get();
+            MvmWeights {
+                r: Arc::new(m.mvm.r_row_major()),
+                n_act: m.mvm.n_act(),
+                n_meas: m.mvm.n_meas(),
+                precision: m.fast.precision(),
+            }
+        });
+        let (spec, metadata) = py
+            .detach(|| -> nlwfs_core::Result<_> {
+                let model = match model_path {
+                    Some(p) => Some(Arc::new(nlwfs_core::cnn::CnnModel::load(p, None)?)),
+                    None => None,
+                };
+                let metadata = model
+                    .as_ref()
+                    .map(|m| m.metadata().clone())
+                    .unwrap_or_default();
+                let spec = ReconstructorSpec::new(n, model, weights, precision, threads)?;
+                Ok((spec, metadata))
+            })
+            .map_err(to_py)?;
+        let rec = Mutex::new(spec.build().map_err(to_py)?);
+        Ok(PyRealtime {
+            spec,
+            rec,
+            metadata,
+        })
+    }
+
+    #[getter]
+    fn mode(&self) -> &'static str {
+        self.spec.mode().as_str()
+    }
+    #[getter]
+    fn n(&self) -> usize {
+        self.spec.n()
+    }
+    #[getter]
+    fn num_modes(&self) -> usize {
+        self.spec.num_modes()
+    }
+    #[getter]
+    fn num_measurements(&self) -> usize {
+        self.spec.num_measurements()
+    }
+    #[getter]
+    fn precision(&self) -> &'static str {
+        self.spec.precision().as_str()
+    }
+    #[getter]
+    fn threads(&self) -> usize {
+        self.spec.threads()
+    }
+    #[getter]
+    fn metadata(&self) -> HashMap<String, String> {
+        self.metadata.clone()
+    }
+
+    /// Coefficients `(B, M)` for `B` frames: normalised differences `(B, 2, n, n)`
+    /// (`images=False`) or raw pupil images `(B, 4, n, n)` (`images=True`).
+    #[pyo3(signature = (frames, images = false))]
+    fn reconstruct<'py>(
+        &self,
+        py: Python<'py>,
+        frames: PyReadonlyArrayDyn<'py, f32>,
+        images: bool,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let n = self.spec.n();
+        let per = if images { 4 } else { 2 } * n * n;
+        let v = slice(&frames, "frames")?;
+        if v.len() % per != 0 || v.is_empty() {
+            return Err(PyValueError::new_err(format!(
+                "`frames` must hold whole ({}, {n}, {n}) frames, got shape {:?}",
+                if images { 4 } else { 2 },
+                frames.shape()
+            )));
+        }
+        let b = v.len() / per;
+        let m = self.spec.num_modes();
+        let mut out = vec![0f32; b * m];
+        py.detach(|| -> nlwfs_core::Result<()> {
+            let mut rec = self
+                .rec
+                .lock()
+                .map_err(|_| Error::value("reconstructor", "poisoned by an earlier panic"))?;
+            for (x, o) in v.chunks(per).zip(out.chunks_mut(m)) {
+                if images {
+                    rec.reconstruct_images(x, o)?;
+                } else {
+                    rec.reconstruct(x, o)?;
+                }
+            }
+            Ok(())
+        })
+        .map_err(to_py)?;
+        Ok(Array2::from_shape_vec((b, m), out)
+            .expect("c shape")
+            .into_pyarray(py))
+    }
+}
+
+/// Validate an exported CNN file and return its metadata.
+#[pyfunction]
+fn cnn_metadata(py: Python<'_>, path: std::path::PathBuf) -> PyResult<HashMap<String, String>> {
+    py.detach(|| nlwfs_core::cnn::CnnModel::load(path, None).map(|m| m.metadata().clone()))
+        .map_err(to_py)
+}
+
 /// The MVM as a loop reconstructor (fp32, one thread per run).
 struct MvmLoop(FastMvm);
 
@@ -560,6 +706,33 @@ fn closed_loop_runs<'py>(
                 )
             })
         }
+        "reconstructor" => {
+            let obj = obj.ok_or_else(|| PyValueError::new_err("missing reconstructor"))?;
+            let r = obj.bind(py).cast::<PyRealtime>()?.clone();
+            let spec = r.get().spec.with_threads(1).map_err(to_py)?;
+            py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+                let sim = nlwfs_core::Simulator::new(&cfg)?;
+                if sim.output_pixels() != spec.n()
+                    || sim.num_actuators() != spec.num_modes()
+                    || sim.num_measurements() != spec.num_measurements()
+                {
+                    return Err(Error::shape(
+                        "reconstructor (modes, image size)",
+                        format!("{} modes, {} px", sim.num_actuators(), sim.output_pixels()),
+                        format!("{} modes, {} px", spec.num_modes(), spec.n()),
+                    ));
+                }
+                let runner = LoopRunner::new(&sim, &cfg, photons)?;
+                runner.run_many(
+                    || -> nlwfs_core::Result<Box<dyn Reconstructor>> {
+                        Ok(Box::new(spec.build()?))
+                    },
+                    seed,
+                    first_run,
+                    runs,
+                )
+            })
+        }
         "python" => {
             let f = obj.ok_or_else(|| PyValueError::new_err("missing Python reconstructor"))?;
             py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
@@ -616,8 +789,10 @@ fn num_threads() -> usize {
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Simulator>()?;
     m.add_class::<Mvm>()?;
+    m.add_class::<PyRealtime>()?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(cnn_metadata, m)?)?;
     m.add_function(wrap_pyfunction!(closed_loop_runs, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
