@@ -184,11 +184,11 @@ def test_highorder_screens_match_the_fitting_error_theory(cfg):
     theory = 0.232 * (c.actuator_pitch_m / r0_sense) ** (5 / 3)
     assert abs(var / theory - 1) < 0.1, (var, theory)
     assert np.all(ph[:, ~mask] == 0)
-    # What is left is out of the DM's reach: its least-squares DM fit removes little.
+    # What is left is out of the DM's reach: its least-squares DM fit removes nothing.
     sim = nlwfs.Simulator(c)
     f = np.stack([sim.dm_phase(e)[mask] for e in np.eye(sim.num_actuators)], 1)
     fit = f @ np.linalg.lstsq(f, ph[0][mask], rcond=None)[0]
-    assert np.var(ph[0][mask] - fit) > 0.7 * np.var(ph[0][mask])
+    assert np.var(ph[0][mask] - fit) > (1 - 1e-6) * np.var(ph[0][mask])
     r0b, phb = dataset.highorder_phase(
         c, np.arange(50, 60), 7, {"fraction": 1.0, "r0_range_m": [r0, r0]}
     )

@@ -234,7 +234,10 @@ def highorder_phase(
     complex normals make a von Karman screen (outer scale ``config.outer_scale_m``) on a
     periodic ``2n x 2n`` grid of which the ``n x n`` corner is kept. Every spatial frequency
     with both ``|fx|`` and ``|fy|`` below the DM cut-off ``actuators_across / (2 D)`` is
-    removed, leaving what a DM of that pitch cannot fit (the classic fitting-error spectrum).
+    removed (the classic fitting-error spectrum), and finally the screen's least-squares
+    projection onto the DM's influence functions over the pupil is subtracted, so that what is
+    left is exactly what this DM cannot fit: the best DM command for ``DM(c) + screen`` is
+    still ``c``, the stored target.
     """
     spec = check_highorder(highorder)
     if spec is None:
@@ -266,9 +269,41 @@ def highorder_phase(
         r0s[k] = r0
         c = g.standard_normal((big, big)) + 1j * g.standard_normal((big, big))
         ph = np.fft.ifft2(c * amp).real[:n, :n] * (r0 * scale) ** (-5.0 / 6.0)
-        ph = np.where(mask, ph - ph[mask].mean(), 0.0)
-        out[k] = ph
+        v = ph[mask]
+        v -= v.mean()
+        q = _dm_basis(config)
+        v -= q @ (q.T @ v)
+        out[k][mask] = v
     return r0s, out
+
+
+_basis_cache: dict[str, NDArray[np.float64]] = {}
+_basis_lock = threading.Lock()
+
+
+def _dm_basis(config: Config) -> NDArray[np.float64]:
+    """Orthonormal basis ``(n_pupil_pixels, rank)`` of the DM's influence functions (and
+    piston) over the pupil, cached per sensor configuration."""
+    key = config.sensor_hash()
+    with _basis_lock:
+        q = _basis_cache.get(key)
+        if q is None:
+            from .simulator import Simulator
+
+            sim = Simulator(config)
+            mask = sim.pupil_mask
+            na = sim.num_actuators
+            f = np.empty((int(mask.sum()), na + 1))
+            for i in range(na):
+                e = np.zeros(na)
+                e[i] = 1.0
+                f[:, i] = sim.dm_phase(e)[mask]
+            f[:, na] = 1.0
+            u, sv, _ = np.linalg.svd(f, full_matrices=False)
+            q = np.ascontiguousarray(u[:, sv > 1e-9 * sv[0]])
+            _basis_cache.clear()
+            _basis_cache[key] = q
+        return q
 
 
 def _pupil_mask(config: Config) -> NDArray[np.bool_]:
