@@ -230,9 +230,10 @@ def highorder_phase(
 
     Sample ``i`` uses ``PCG64(SeedSequence([seed, i, 1]))`` (a stream the coefficients do not
     use): a uniform decides membership (``< fraction``), a second one gives r0 log-uniform in
-    ``r0_range_m`` (at ``config.r0_wavelength_m``, scaled by lambda^(6/5)), then ``(2n)^2``
-    complex normals make a von Karman screen (outer scale ``config.outer_scale_m``) on a
-    periodic ``2n x 2n`` grid of which the ``n x n`` corner is kept. Every spatial frequency
+    ``r0_range_m`` (at ``config.r0_wavelength_m``, scaled by lambda^(6/5)), then ``n^2``
+    complex normals make a von Karman screen (outer scale ``config.outer_scale_m``) on the
+    ``n x n`` pupil grid, periodic over D (harmless here: the DM-fittable low frequencies, which
+    periodicity would distort most, are removed anyway). Every spatial frequency
     with both ``|fx|`` and ``|fy|`` below the DM cut-off ``actuators_across / (2 D)`` is
     removed (the classic fitting-error spectrum), and finally the screen's least-squares
     projection onto the DM's influence functions over the pupil is subtracted, so that what is
@@ -245,7 +246,7 @@ def highorder_phase(
     seed = _check_seed(seed)
     idx = np.asarray(indices)
     n = config.pupil_pixels
-    big = 2 * n
+    big = n
     dx = config.diameter_m / n
     f = np.fft.fftfreq(big, dx)
     fc = config.actuators_across / (2.0 * config.diameter_m)
@@ -268,12 +269,17 @@ def highorder_phase(
         r0 = math.exp(log_lo + u * log_span)
         r0s[k] = r0
         c = g.standard_normal((big, big)) + 1j * g.standard_normal((big, big))
-        ph = np.fft.ifft2(c * amp).real[:n, :n] * (r0 * scale) ** (-5.0 / 6.0)
-        v = ph[mask]
-        v -= v.mean()
+        ph = np.fft.ifft2(c * amp).real * (r0 * scale) ** (-5.0 / 6.0)
+        out[k] = ph
+    # Remove what the DM (and piston) can fit, for all samples at once (BLAS-3).
+    sel = np.flatnonzero(r0s > 0)
+    if sel.size:
         q = _dm_basis(config)
-        v -= q @ (q.T @ v)
-        out[k][mask] = v
+        v = out[sel][:, mask].astype(np.float64)
+        v -= (v @ q) @ q.T
+        w = np.zeros((sel.size, n, n), np.float32)
+        w[:, mask] = v
+        out[sel] = w
     return r0s, out
 
 
@@ -299,8 +305,10 @@ def _dm_basis(config: Config) -> NDArray[np.float64]:
                 e[i] = 1.0
                 f[:, i] = sim.dm_phase(e)[mask]
             f[:, na] = 1.0
-            u, sv, _ = np.linalg.svd(f, full_matrices=False)
-            q = np.ascontiguousarray(u[:, sv > 1e-9 * sv[0]])
+            # Q = F V L^-1/2 from the eigendecomposition F^T F = V L V^T (cheaper than an SVD).
+            lam, vec = np.linalg.eigh(f.T @ f)
+            keep = lam > 1e-10 * lam[-1]
+            q = np.ascontiguousarray((f @ vec[:, keep]) / np.sqrt(lam[keep]))
             _basis_cache.clear()
             _basis_cache[key] = q
         return q

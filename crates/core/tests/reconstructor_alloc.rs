@@ -1,0 +1,96 @@
+//! `RealtimeReconstructor::reconstruct` (MVM, CNN+MVM, raw images; 1 and 2 threads) performs
+//! no heap allocation once built (counting global allocator, per thread).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::Arc;
+
+use nlwfs_core::cnn::{random_model_bytes, CnnMode, CnnModel};
+use nlwfs_core::grid::Grid;
+use nlwfs_core::mvm::Precision;
+use nlwfs_core::reconstructor::{CnnPrecision, Mode, MvmWeights, ReconstructorSpec};
+
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to the system allocator, only counting calls.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            ALLOCS.with(|a| a.set(a.get() + 1));
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            ALLOCS.with(|a| a.set(a.get() + 1));
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn reconstruct_does_not_allocate() {
+    let n = 16;
+    let m = 52;
+    let n_valid = Grid::new(n, 1.0)
+        .circular_mask(1.0)
+        .iter()
+        .filter(|&&b| b)
+        .count();
+    let n_meas = 2 * n_valid;
+    let r: Vec<f32> = (0..m * n_meas)
+        .map(|i| ((i * 31) % 97) as f32 / 97.0 - 0.5)
+        .collect();
+    let bytes = random_model_bytes(n, m, 3, CnnMode::CnnMvm, "h", &[], &[]).unwrap();
+    let model = Arc::new(CnnModel::from_bytes(&bytes, "mem", None).unwrap());
+    let map: Vec<f32> = (0..2 * n * n)
+        .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+        .collect();
+    let images: Vec<f32> = (0..4 * n * n).map(|i| ((i * 13) % 29) as f32).collect();
+    let mut out = vec![0f32; m];
+    for threads in [1, 2] {
+        for cnn in [None, Some(model.clone())] {
+            let w = MvmWeights {
+                r: Arc::new(r.clone()),
+                n_act: m,
+                n_meas,
+                precision: Precision::F32,
+            };
+            let spec =
+                ReconstructorSpec::new(n, cnn, Some(w), CnnPrecision::Fp32, threads).unwrap();
+            let mut rec = spec.build().unwrap();
+            rec.reconstruct(&map, &mut out).unwrap();
+            rec.reconstruct_images(&images, &mut out).unwrap();
+            ALLOCS.with(|a| a.set(0));
+            COUNTING.with(|c| c.set(true));
+            let mut ok = true;
+            for _ in 0..20 {
+                ok &= rec.reconstruct(&map, &mut out).is_ok();
+                ok &= rec.reconstruct_images(&images, &mut out).is_ok();
+            }
+            COUNTING.with(|c| c.set(false));
+            assert!(ok);
+            let mode = spec.mode();
+            assert!(matches!(mode, Mode::Mvm | Mode::CnnMvm));
+            assert_eq!(
+                ALLOCS.with(Cell::get),
+                0,
+                "{mode:?}, {threads} threads allocated"
+            );
+        }
+    }
+}
