@@ -96,6 +96,22 @@ def test_cnn_mvm_is_mvm_plus_cnn(sim, files):
     np.testing.assert_array_equal(only.reconstruct_batch(s), mvm.reconstruct_batch(s))
 
 
+def test_int8_and_two_threads(sim, files):
+    mvm = files["mvm"]
+    s = _frames(sim, k=8, seed=2)
+    fp = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=mvm).reconstruct_batch(s)
+    fp2 = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=mvm, threads=2).reconstruct_batch(s)
+    np.testing.assert_array_equal(fp, fp2)
+    q = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=mvm, precision="int8")
+    assert q.precision == "int8"
+    qa = q.reconstruct_batch(s)
+    q2 = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=mvm, precision="int8", threads=2)
+    np.testing.assert_array_equal(qa, q2.reconstruct_batch(s))
+    nl = fp - mvm.reconstruct_batch(s)  # the CNN term, where the int8 error lives
+    rel = np.sqrt(np.mean((qa - fp) ** 2) / np.mean(nl**2))
+    assert 0 < rel < 0.1, rel
+
+
 def test_raw_pupil_images_give_the_same_estimate(cfg, sim, files):
     rec = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=files["mvm"])
     c = np.random.default_rng(4).normal(0, 0.3, sim.num_actuators)

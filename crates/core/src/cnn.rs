@@ -13,6 +13,8 @@
 //! Three kernel sets, picked at run time ([`CnnIsa::detect`]): portable (auto-vectorised, no
 //! FMA), AVX2+FMA and AVX-512 intrinsics (`cnn/x86.rs`: blocks of 2 resp. 8 output pixels
 //! with their 32-channel accumulators in registers). They agree within float rounding.
+//! [`CnnInt8Forward`] (`cnn/int8.rs`) is the int8 path (u8/s8 products, int32 sums), with
+//! bit-identical portable, AVX2 and AVX-512 VNNI kernels ([`Int8Isa`]).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -901,5 +903,16 @@ pub fn random_model_bytes(
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
+mod int8;
+#[cfg(target_arch = "x86_64")]
+mod int8_x86;
+pub use int8::{
+    calibration_clips, calibration_json, random_int8_test_input, random_model_bytes_calibrated,
+    reference_activations, CnnInt8Forward, Int8Clip, Int8Isa, Int8Options, CALIBRATION_POINTS,
+};
+
 #[cfg(test)]
 mod tests;
+
+#[cfg(test)]
+mod int8_tests;

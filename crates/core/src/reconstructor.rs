@@ -19,7 +19,7 @@
 use std::sync::Arc;
 
 use crate::closed_loop::{LoopInput, Reconstructor};
-use crate::cnn::{CnnForward, CnnMode, CnnModel};
+use crate::cnn::{CnnForward, CnnInt8Forward, CnnMode, CnnModel};
 use crate::error::{Error, Result};
 use crate::grid::Grid;
 use crate::mvm::{FastMvm, FastMvmOptions, Precision as MvmPrecision};
@@ -251,12 +251,7 @@ impl ReconstructorSpec {
         };
         let cnn = match (&self.cnn, self.precision) {
             (Some(m), CnnPrecision::Fp32) => Some(Engine::Fp32(Box::new(CnnForward::new(m)))),
-            (Some(_), CnnPrecision::Int8) => {
-                return Err(Error::value(
-                    "precision",
-                    "the int8 CNN path is not built yet",
-                ))
-            }
+            (Some(m), CnnPrecision::Int8) => Some(Engine::Int8(Box::new(CnnInt8Forward::new(m)?))),
             (None, _) => None,
         };
         let n2 = self.n * self.n;
@@ -273,12 +268,14 @@ impl ReconstructorSpec {
 
 enum Engine {
     Fp32(Box<CnnForward>),
+    Int8(Box<CnnInt8Forward>),
 }
 
 impl Engine {
     fn forward(&mut self, input: &[f32], out: &mut [f32]) -> Result<()> {
         match self {
             Engine::Fp32(f) => f.forward(input, out),
+            Engine::Int8(f) => f.forward(input, out),
         }
     }
 }
@@ -364,9 +361,13 @@ impl RealtimeReconstructor {
             Mode::Cnn => self.cnn_forward(s, out),
             Mode::CnnMvm => {
                 let mut nl = std::mem::take(&mut self.cnn_out);
-                let r = self
-                    .cnn_forward(s, &mut nl)
-                    .and_then(|_| self.mvm_apply(vector, out));
+                // With 2 threads the MVM's worker computes `R s` while this thread runs the CNN.
+                let r = match (&self.mvm, &mut self.cnn) {
+                    (Some(m), Some(c)) => m
+                        .apply_overlapped(vector, out, || c.forward(s, &mut nl))
+                        .and_then(|r| r),
+                    _ => Err(Error::value("reconstructor", "CNN+MVM needs both parts")),
+                };
                 if r.is_ok() {
                     out.iter_mut().zip(&nl).for_each(|(o, &c)| *o += c);
                 }
@@ -544,6 +545,51 @@ mod tests {
             o2, nl,
             "same weights (seed 2) in cnn mode give the CNN output alone"
         );
+    }
+
+    #[test]
+    fn int8_and_two_threads_agree_with_fp32() {
+        use crate::cnn::random_model_bytes_calibrated;
+        let sim = Simulator::new(&small_config()).unwrap();
+        let n = sim.output_pixels();
+        let na = sim.num_actuators();
+        let bytes = random_model_bytes_calibrated(n, na, 4, CnnMode::CnnMvm, "h", 8).unwrap();
+        let cnn = Arc::new(CnnModel::from_bytes(&bytes, "test", None).unwrap());
+        let w = weights(&sim, 5);
+        let c: Vec<f32> = random_matrix(1, na, 8).iter().map(|v| 0.6 * v).collect();
+        let mut ws = sim.workspace();
+        let mut map = vec![0f32; sim.map_len()];
+        sim.measure_into(&c, None, None, &mut ws, &mut map).unwrap();
+        let run = |prec, threads| {
+            let spec = ReconstructorSpec::new(n, Some(cnn.clone()), Some(w.clone()), prec, threads)
+                .unwrap();
+            let mut rec = spec.build().unwrap();
+            let mut out = vec![0f32; na];
+            // Several calls: the 2-thread worker must give the same result every time.
+            for _ in 0..3 {
+                rec.reconstruct(&map, &mut out).unwrap();
+            }
+            out
+        };
+        let f1 = run(CnnPrecision::Fp32, 1);
+        let f2 = run(CnnPrecision::Fp32, 2);
+        assert_eq!(
+            f1, f2,
+            "the overlapped 2-thread CNN+MVM is the same arithmetic"
+        );
+        let i1 = run(CnnPrecision::Int8, 1);
+        assert_eq!(i1, run(CnnPrecision::Int8, 2));
+        let err: f64 = f1
+            .iter()
+            .zip(&i1)
+            .map(|(&a, &b)| ((a - b) as f64).powi(2))
+            .sum();
+        let pow: f64 = f1.iter().map(|&a| (a as f64).powi(2)).sum();
+        let rel = (err / pow).sqrt();
+        assert!(rel < 0.05 && rel > 0.0, "int8 vs fp32 relative RMS {rel}");
+        // No calibration in the file: int8 is refused at construction.
+        let plain = model(n, na, CnnMode::CnnMvm, 4);
+        assert!(ReconstructorSpec::new(n, Some(plain), Some(w), CnnPrecision::Int8, 1).is_err());
     }
 
     #[test]

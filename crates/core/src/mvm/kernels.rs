@@ -1404,6 +1404,19 @@ impl FastMvm {
     /// Errors: wrong lengths, a non-finite element in `s`, or a concurrent call on the same
     /// applier from another thread (one call at a time; build one applier per thread).
     pub fn apply(&self, s: &[f32], out: &mut [f32]) -> Result<()> {
+        self.apply_overlapped(s, out, || ())
+    }
+
+    /// [`FastMvm::apply`], running `work` on the calling thread while the persistent worker
+    /// (2 threads) already computes rows of `R s`; the caller joins in once `work` returns.
+    /// With one thread `work` simply runs first. Use it to overlap the MVM with independent
+    /// work of the same frame (the CNN of CNN+MVM). `work` runs only if the inputs are valid.
+    pub fn apply_overlapped<T>(
+        &self,
+        s: &[f32],
+        out: &mut [f32],
+        work: impl FnOnce() -> T,
+    ) -> Result<T> {
         let inner = &*self.inner;
         let w = &inner.w;
         if s.len() != w.n_cols {
@@ -1475,6 +1488,7 @@ impl FastMvm {
             if inner.sleeping.load(Ordering::SeqCst) {
                 h.thread().unpark();
             }
+            let t = work();
             let mut mine = 0;
             while let Some(k) = inner.claim(gen, true) {
                 // SAFETY: `s` and `out` are borrowed for the whole call and only accessed
@@ -1486,15 +1500,18 @@ impl FastMvm {
                 inner.meet.store(mine.clamp(1, nb), Ordering::Relaxed);
             }
             guard.finish()?;
+            drop(guard);
+            Ok(t)
         } else {
+            let t = work();
             inner.seq.store(gen, Ordering::Relaxed);
             for k in 0..nb {
                 // SAFETY: as above, single-threaded.
                 unsafe { inner.run_block(k, &job) };
             }
+            drop(guard);
+            Ok(t)
         }
-        drop(guard);
-        Ok(())
     }
 
     /// Rows of `R` (outputs).

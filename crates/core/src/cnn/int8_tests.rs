@@ -1,0 +1,358 @@
+use super::*;
+
+const HASH: &str = "0123456789abcdef";
+
+fn calibrated(n: usize, m: usize, seed: u64) -> CnnModel {
+    let bytes = random_model_bytes_calibrated(n, m, seed, CnnMode::Cnn, HASH, 8).unwrap();
+    CnnModel::from_bytes(&bytes, "mem", None).unwrap()
+}
+
+fn rel_rms(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2))
+        .sum();
+    let den: f64 = b.iter().map(|&y| f64::from(y).powi(2)).sum();
+    (num / den).sqrt()
+}
+
+fn all_options() -> Vec<Int8Options> {
+    let mut v = Vec::new();
+    for clip in [Int8Clip::Absmax, Int8Clip::Percentile] {
+        for fc_single in [false, true] {
+            v.push(Int8Options { clip, fc_single });
+        }
+    }
+    v
+}
+
+fn available_isas() -> Vec<Int8Isa> {
+    Int8Isa::ALL.into_iter().filter(|i| i.available()).collect()
+}
+
+#[test]
+fn reference_activations_match_fp32_forward() {
+    let model = calibrated(9, 7, 1);
+    let x = random_int8_test_input(9, 5);
+    let acts = reference_activations(&model, &x).unwrap();
+    assert_eq!(acts.len(), CALIBRATION_POINTS.len());
+    let mut out = vec![0f32; 7];
+    CnnForward::with_isa(&model, CnnIsa::Portable)
+        .forward(&x, &mut out)
+        .unwrap();
+    assert!(rel_rms(&acts[7], &out) < 1e-5, "{:?} {:?}", acts[7], out);
+    assert_eq!(acts[1].len(), 9 * 9 * CHANNELS);
+    assert_eq!(acts[3].len(), 5 * 5 * CHANNELS);
+    assert_eq!(acts[6].len(), 4 * 5 * 5);
+}
+
+#[test]
+fn isa_detection_is_consistent() {
+    let d = Int8Isa::detect();
+    assert!(d.available());
+    assert!(Int8Isa::Portable.available());
+    let model = calibrated(8, 3, 2);
+    for isa in Int8Isa::ALL {
+        let f = CnnInt8Forward::with_isa(&model, isa).unwrap();
+        if isa.available() {
+            assert_eq!(f.isa(), isa);
+        } else {
+            assert_eq!(f.isa(), Int8Isa::Portable);
+        }
+    }
+    eprintln!("int8 ISAs available: {:?}", available_isas());
+}
+
+#[test]
+fn all_isas_bit_identical() {
+    let isas = available_isas();
+    for (n, m, seed) in [(8, 5, 3), (9, 4, 4), (16, 33, 5), (32, 216, 6), (33, 7, 7)] {
+        let model = calibrated(n, m, seed);
+        for opts in all_options() {
+            let mut fwds: Vec<CnnInt8Forward> = isas
+                .iter()
+                .map(|&i| CnnInt8Forward::with_options(&model, i, opts).unwrap())
+                .collect();
+            let mut inputs: Vec<Vec<f32>> =
+                (0..4).map(|s| random_int8_test_input(n, 77 + s)).collect();
+            // Saturation (beyond the input clip), zeros, extremes.
+            inputs.push(inputs[0].iter().map(|v| v * 3.0).collect());
+            inputs.push(vec![0.0; 2 * n * n]);
+            inputs.push(
+                (0..2 * n * n)
+                    .map(|i| if i % 3 == 0 { 1e30 } else { -1e30 })
+                    .collect(),
+            );
+            for x in &inputs {
+                let outs: Vec<Vec<u32>> = fwds
+                    .iter_mut()
+                    .map(|f| {
+                        let mut o = vec![0f32; m];
+                        f.forward(x, &mut o).unwrap();
+                        o.iter().map(|v| v.to_bits()).collect()
+                    })
+                    .collect();
+                for (k, o) in outs.iter().enumerate().skip(1) {
+                    assert_eq!(
+                        o, &outs[0],
+                        "n={n} {opts:?}: {:?} differs from portable",
+                        isas[k]
+                    );
+                }
+                // Internal activations too.
+                for f in &fwds[1..] {
+                    assert_eq!(f.a, fwds[0].a);
+                    assert_eq!(f.c, fwds[0].c);
+                    assert_eq!(f.feat, fwds[0].feat);
+                    assert_eq!(f.acc, fwds[0].acc);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn int8_close_to_fp32_on_random_model() {
+    for (n, m, seed) in [(16, 40, 11), (32, 216, 12)] {
+        let model = calibrated(n, m, seed);
+        let mut f32fwd = CnnForward::new(&model);
+        for opts in all_options() {
+            let mut q = CnnInt8Forward::with_options(&model, Int8Isa::detect(), opts).unwrap();
+            let (mut num, mut den) = (0f64, 0f64);
+            for s in 0..16 {
+                // Not the calibration inputs (seeds 1000..).
+                let x = random_int8_test_input(n, 5000 + s);
+                let mut a = vec![0f32; m];
+                let mut b = vec![0f32; m];
+                f32fwd.forward(&x, &mut a).unwrap();
+                q.forward(&x, &mut b).unwrap();
+                let r = rel_rms(&b, &a);
+                num += r * r;
+                den += 1.0;
+            }
+            let r = (num / den).sqrt();
+            eprintln!("random model n={n} M={m} {opts:?}: int8 vs fp32 relative RMS {r:.4}");
+            // Measured 0.020 (n = 32, absmax) .. 0.041 (n = 16, percentile).
+            assert!(r < 0.06, "n={n} {opts:?}: relative RMS {r}");
+        }
+    }
+}
+
+#[test]
+fn forward_rejects_bad_input() {
+    let model = calibrated(8, 5, 13);
+    let mut f = CnnInt8Forward::new(&model).unwrap();
+    let mut out = vec![0f32; 5];
+    assert!(f.forward(&[0.0; 127], &mut out).is_err());
+    assert!(f.forward(&[0.0; 128], &mut [0.0; 4]).is_err());
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut x = vec![0.1; 128];
+        x[77] = bad;
+        out.fill(42.0);
+        assert!(matches!(f.forward(&x, &mut out), Err(Error::NonFinite(_))));
+        assert!(out.iter().all(|&v| v == 42.0));
+    }
+    assert!(f.forward(&[0.1; 128], &mut out).is_ok());
+    assert!(out.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn unusable_calibration_is_an_error() {
+    let good = calibrated(8, 5, 14);
+    let text = good.metadata()["int8_calibration"].clone();
+    let with = |calib: Option<&str>| {
+        let bytes = random_model_bytes(
+            8,
+            5,
+            14,
+            CnnMode::Cnn,
+            HASH,
+            &[("int8_calibration", calib)],
+            &[],
+        )
+        .unwrap();
+        CnnModel::from_bytes(&bytes, "mem", None).unwrap()
+    };
+    assert!(CnnInt8Forward::new(&with(Some(&text))).is_ok());
+    // Missing, empty, no points, a missing point.
+    assert!(CnnInt8Forward::new(&with(None)).is_err());
+    assert!(CnnInt8Forward::new(&with(Some("{\"points\": []}"))).is_err());
+    assert!(CnnInt8Forward::new(&with(Some("{}"))).is_err());
+    assert!(CnnInt8Forward::new(&with(Some("[1, 2]"))).is_err());
+    let v: Value = serde_json::from_str(&text).unwrap();
+    for (point, key, val) in [
+        ("conv3", "scale", serde_json::json!(0.0)),
+        ("conv3", "scale", serde_json::json!(-1.0)),
+        ("input", "scale", serde_json::json!("nan")),
+        ("conv6", "percentile", serde_json::json!(-2.0)),
+        ("conv1", "percentile", serde_json::json!(null)),
+        ("conv2", "name", serde_json::json!("conv7")),
+        ("conv5", "percentile", serde_json::json!(1e300)),
+        ("conv4", "absmax", serde_json::json!(-3.0)),
+        ("conv1", "absmax", serde_json::json!("x")),
+    ] {
+        let mut w = v.clone();
+        for p in w["points"].as_array_mut().unwrap() {
+            if p["name"] == point {
+                p[key] = val.clone();
+            }
+        }
+        let clip = if key == "percentile" {
+            Int8Clip::Percentile
+        } else {
+            Int8Clip::Absmax
+        };
+        let opts = Int8Options {
+            clip,
+            fc_single: false,
+        };
+        let r = CnnInt8Forward::with_options(&with(Some(&w.to_string())), Int8Isa::Portable, opts);
+        assert!(r.is_err(), "{point}.{key} = {val} accepted");
+    }
+    // Absmax is still fine when only the percentile is bad.
+    let mut w = v.clone();
+    for p in w["points"].as_array_mut().unwrap() {
+        p["percentile"] = serde_json::json!(-1.0);
+    }
+    let m = with(Some(&w.to_string()));
+    assert!(CnnInt8Forward::with_options(&m, Int8Isa::Portable, Int8Options::default()).is_ok());
+    assert!(CnnInt8Forward::with_options(
+        &m,
+        Int8Isa::Portable,
+        Int8Options {
+            clip: Int8Clip::Percentile,
+            fc_single: false
+        }
+    )
+    .is_err());
+}
+
+#[test]
+fn all_zero_weights_and_dead_layers_work() {
+    // conv4 all zero: its output is relu(bias) only; a calibration of 0 with scale 1 (the
+    // export's convention for an all-zero tensor) must still quantise.
+    let n = 8;
+    let zeros = vec![0u8; 32 * 32 * 9 * 4];
+    let t = (
+        "conv4.weight".to_string(),
+        Dtype::F32,
+        vec![32, 32, 3, 3],
+        zeros,
+    );
+    let bytes =
+        random_model_bytes(n, 3, 15, CnnMode::Cnn, HASH, &[], std::slice::from_ref(&t)).unwrap();
+    let model = CnnModel::from_bytes(&bytes, "mem", None).unwrap();
+    let calib = calibration_json(&model, [random_int8_test_input(n, 1).as_slice()], 99.99).unwrap();
+    let bytes = random_model_bytes(
+        n,
+        3,
+        15,
+        CnnMode::Cnn,
+        HASH,
+        &[("int8_calibration", Some(&calib))],
+        &[t],
+    )
+    .unwrap();
+    let model = CnnModel::from_bytes(&bytes, "mem", None).unwrap();
+    let mut outs = Vec::new();
+    for isa in available_isas() {
+        let mut f = CnnInt8Forward::with_isa(&model, isa).unwrap();
+        let mut o = vec![0f32; 3];
+        f.forward(&random_int8_test_input(n, 2), &mut o).unwrap();
+        assert!(o.iter().all(|v| v.is_finite()));
+        outs.push(o);
+    }
+    assert!(outs.windows(2).all(|w| w[0] == w[1]));
+}
+
+/// int8 vs fp32 on a trained model and real frames. Run with
+/// `NLWFS_INT8_MODEL=model.safetensors NLWFS_INT8_FRAMES=frames.f32 [NLWFS_INT8_LINEAR=rs.f32]
+/// cargo test --release -p nlwfs-core int8_trained -- --ignored --nocapture`; `frames.f32` is
+/// raw little-endian f32 frames `[2, n, n]`, the optional `rs.f32` the MVM term `R s` (`M`
+/// floats per frame) for the error relative to the full cnn+mvm estimate.
+#[test]
+#[ignore]
+fn int8_trained_model_accuracy() {
+    let (Ok(mp), Ok(fp)) = (
+        std::env::var("NLWFS_INT8_MODEL"),
+        std::env::var("NLWFS_INT8_FRAMES"),
+    ) else {
+        eprintln!("NLWFS_INT8_MODEL / NLWFS_INT8_FRAMES not set; skipped");
+        return;
+    };
+    let model = CnnModel::load(&mp, None).unwrap();
+    let (n, m) = (model.n(), model.num_modes());
+    let read = |p: &str| -> Vec<f32> {
+        std::fs::read(p)
+            .unwrap()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    };
+    let frames = read(&fp);
+    let lin = std::env::var("NLWFS_INT8_LINEAR").ok().map(|p| read(&p));
+    let count = frames.len() / (2 * n * n);
+    let mut fwd = CnnForward::new(&model);
+    {
+        // Error from the input quantisation alone (fp32 network on dequantised input).
+        let sin = calibration_clips(&model, Int8Clip::Percentile).unwrap()[0] as f32 / 127.0;
+        let (mut e2, mut r2) = (0f64, 0f64);
+        for i in 0..count {
+            let x = &frames[i * 2 * n * n..(i + 1) * 2 * n * n];
+            let xq: Vec<f32> = x
+                .iter()
+                .map(|v| (v / sin).clamp(-127.0, 127.0).round_ties_even() * sin)
+                .collect();
+            let mut a = vec![0f32; m];
+            let mut b = vec![0f32; m];
+            fwd.forward(x, &mut a).unwrap();
+            fwd.forward(&xq, &mut b).unwrap();
+            for j in 0..m {
+                e2 += (f64::from(b[j]) - f64::from(a[j])).powi(2);
+                r2 += f64::from(a[j]).powi(2);
+            }
+        }
+        eprintln!(
+            "input quantisation alone: relative RMS {:.4}",
+            (e2 / r2).sqrt()
+        );
+    }
+    for opts in all_options() {
+        let mut q = CnnInt8Forward::with_options(&model, Int8Isa::detect(), opts).unwrap();
+        let (mut e2, mut r2, mut t2, mut per) = (0f64, 0f64, 0f64, Vec::new());
+        for i in 0..count {
+            let x = &frames[i * 2 * n * n..(i + 1) * 2 * n * n];
+            let mut a = vec![0f32; m];
+            let mut b = vec![0f32; m];
+            fwd.forward(x, &mut a).unwrap();
+            q.forward(x, &mut b).unwrap();
+            per.push(rel_rms(&b, &a));
+            for j in 0..m {
+                let d = f64::from(b[j]) - f64::from(a[j]);
+                e2 += d * d;
+                r2 += f64::from(a[j]).powi(2);
+                if let Some(l) = &lin {
+                    t2 += (f64::from(a[j]) + f64::from(l[i * m + j])).powi(2);
+                }
+            }
+        }
+        per.sort_by(f64::total_cmp);
+        eprintln!(
+            "{opts:?} ({:?}): {count} frames, int8 vs fp32 relative RMS of the CNN output \
+             {:.4} (per-frame median {:.4}, p90 {:.4}){}",
+            q.isa(),
+            (e2 / r2).sqrt(),
+            per[per.len() / 2],
+            per[per.len() * 9 / 10],
+            if lin.is_some() {
+                format!(
+                    ", relative to the full cnn+mvm estimate {:.4}",
+                    (e2 / t2).sqrt()
+                )
+            } else {
+                String::new()
+            }
+        );
+    }
+}

@@ -1,0 +1,306 @@
+//! AVX2 and AVX-512 VNNI kernels of the int8 network (layouts and arithmetic: `int8.rs`).
+//!
+//! Convolutions: output channels in the vector lanes (int32 accumulators), one broadcast group
+//! of 4 input bytes per step. VNNI: `vpdpbusd` (u8 x s8, 4 products summed into each int32
+//! lane, non-saturating), blocks of 8 output pixels = 16 zmm accumulators, the two weight
+//! vectors of a group loaded once per block. AVX2 (no VNNI): bytes widened to 16 bit and
+//! `vpmaddwd` (exact: 255 * 127 * 2 fits int16 products summed in int32; `vpmaddubsw` would
+//! saturate), lanes holding pairs of partial sums that one `vphaddd` per pixel combines.
+//! Requantisation: `cvtdq2ps`, one `mulps`, clamp to [0, 255], round half to even; the same
+//! f32 operations as the portable `requant`, so every ISA gives the same bytes.
+
+use std::arch::x86_64::*;
+
+use super::int8::QConv;
+use super::CHANNELS;
+
+/// Checks the buffer bounds every conv kernel relies on (once per layer).
+fn check_conv_bounds<const G: usize>(
+    inp: &[u8],
+    row_bytes: usize,
+    step: usize,
+    stride: usize,
+    q: &QConv,
+    out: &[u8],
+    ho: usize,
+) {
+    assert!(ho >= 1);
+    let last_in = (stride * (ho - 1) + 2) * row_bytes + (ho - 1) * step + 4 * G;
+    assert!(last_in <= inp.len(), "int8 conv input buffer too small");
+    assert!(
+        q.w.len() >= 3 * G * CHANNELS * 4,
+        "int8 conv weights too small"
+    );
+    let last_out = (ho * (ho + 2) + ho + 1) * CHANNELS;
+    assert!(last_out <= out.len(), "int8 conv output buffer too small");
+}
+
+/// AVX-512 VNNI 3x3 convolution + requantisation (see `conv_portable` for the arguments).
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+pub(super) fn conv_vnni<const G: usize>(
+    inp: &[u8],
+    row_bytes: usize,
+    step: usize,
+    stride: usize,
+    q: &QConv,
+    out: &mut [u8],
+    ho: usize,
+) {
+    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out, ho);
+    let ip = inp.as_ptr();
+    let wp = q.w.as_ptr();
+    let op = out.as_mut_ptr();
+    // SAFETY: every access below stays within the bounds checked by `check_conv_bounds`
+    // (unaligned loads/stores only).
+    unsafe {
+        let b = [
+            _mm512_loadu_si512(q.bias.as_ptr() as *const _),
+            _mm512_loadu_si512(q.bias.as_ptr().add(16) as *const _),
+        ];
+        let m = [
+            _mm512_loadu_ps(q.mult.as_ptr()),
+            _mm512_loadu_ps(q.mult.as_ptr().add(16)),
+        ];
+        let k = Geom {
+            row_bytes,
+            step,
+            stride,
+            out_wp: ho + 2,
+        };
+        for y in 0..ho {
+            let mut x = 0;
+            while x + 8 <= ho {
+                block_vnni::<8, G>(ip, wp, op, &k, b, m, y, x);
+                x += 8;
+            }
+            while x + 4 <= ho {
+                block_vnni::<4, G>(ip, wp, op, &k, b, m, y, x);
+                x += 4;
+            }
+            while x < ho {
+                block_vnni::<1, G>(ip, wp, op, &k, b, m, y, x);
+                x += 1;
+            }
+        }
+    }
+}
+
+/// Addressing of one convolution.
+struct Geom {
+    row_bytes: usize,
+    step: usize,
+    stride: usize,
+    out_wp: usize,
+}
+
+/// # Safety
+/// AVX-512 VNNI; the pixels `(y, x0 .. x0 + P)` are within the bounds of `check_conv_bounds`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+#[inline]
+unsafe fn block_vnni<const P: usize, const G: usize>(
+    ip: *const u8,
+    wp: *const i8,
+    op: *mut u8,
+    k: &Geom,
+    bias: [__m512i; 2],
+    mult: [__m512; 2],
+    y: usize,
+    x0: usize,
+) {
+    let mut acc = [bias; P];
+    for ky in 0..3 {
+        // SAFETY: in bounds (caller).
+        unsafe {
+            let rp = ip.add((k.stride * y + ky) * k.row_bytes + x0 * k.step);
+            let wk = wp.add(ky * G * CHANNELS * 4);
+            for g in 0..G {
+                let w0 = _mm512_loadu_si512(wk.add(g * 128) as *const _);
+                let w1 = _mm512_loadu_si512(wk.add(g * 128 + 64) as *const _);
+                for p in 0..P {
+                    let a = (rp.add(p * k.step + 4 * g) as *const i32).read_unaligned();
+                    let a = _mm512_set1_epi32(a);
+                    acc[p][0] = _mm512_dpbusd_epi32(acc[p][0], a, w0);
+                    acc[p][1] = _mm512_dpbusd_epi32(acc[p][1], a, w1);
+                }
+            }
+        }
+    }
+    let zero = _mm512_setzero_ps();
+    let top = _mm512_set1_ps(255.0);
+    for p in 0..P {
+        // SAFETY: in bounds (caller).
+        unsafe {
+            let o = op.add(((y + 1) * k.out_wp + x0 + p + 1) * CHANNELS);
+            for j in 0..2 {
+                let f = _mm512_mul_ps(_mm512_cvtepi32_ps(acc[p][j]), mult[j]);
+                let f = _mm512_min_ps(_mm512_max_ps(f, zero), top);
+                let i = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+                    f,
+                );
+                _mm_storeu_si128(o.add(16 * j) as *mut __m128i, _mm512_cvtepi32_epi8(i));
+            }
+        }
+    }
+}
+
+/// AVX2 3x3 convolution + requantisation (see `conv_portable` for the arguments); uses the
+/// i16 weights `q.w16`.
+#[target_feature(enable = "avx2")]
+pub(super) fn conv_avx2<const G: usize>(
+    inp: &[u8],
+    row_bytes: usize,
+    step: usize,
+    stride: usize,
+    q: &QConv,
+    out: &mut [u8],
+    ho: usize,
+) {
+    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out, ho);
+    assert!(
+        q.w16.len() >= 3 * G * CHANNELS * 4,
+        "int8 conv i16 weights missing"
+    );
+    let ip = inp.as_ptr();
+    let wp = q.w16.as_ptr();
+    let k = Geom {
+        row_bytes,
+        step,
+        stride,
+        out_wp: ho + 2,
+    };
+    let zero = _mm256_setzero_ps();
+    let top = _mm256_set1_ps(255.0);
+    for y in 0..ho {
+        for x in 0..ho {
+            let mut acc = [_mm256_setzero_si256(); 8];
+            for ky in 0..3 {
+                // SAFETY: in bounds (`check_conv_bounds`; w16 has the length of w).
+                unsafe {
+                    let rp = ip.add((k.stride * y + ky) * k.row_bytes + x * k.step);
+                    let wk = wp.add(ky * G * CHANNELS * 4);
+                    for g in 0..G {
+                        let a = (rp.add(4 * g) as *const i32).read_unaligned();
+                        // [a0 a1 a2 a3] repeated, as i16.
+                        let a = _mm256_cvtepu8_epi16(_mm_set1_epi32(a));
+                        for (c, acc) in acc.iter_mut().enumerate() {
+                            let w = _mm256_loadu_si256(wk.add(g * 128 + 16 * c) as *const _);
+                            *acc = _mm256_add_epi32(*acc, _mm256_madd_epi16(a, w));
+                        }
+                    }
+                }
+            }
+            // acc[c] lane pairs (2i, 2i + 1) are the two halves of output channel 4c + i.
+            let mut res = [0i32; CHANNELS];
+            for c2 in 0..4 {
+                let hsum = _mm256_hadd_epi32(acc[2 * c2], acc[2 * c2 + 1]);
+                let v = _mm256_permute4x64_epi64::<0b11_01_10_00>(hsum);
+                // SAFETY: bias, mult and res have 32 entries; 8 c2 + 8 <= 32.
+                unsafe {
+                    let v = _mm256_add_epi32(
+                        v,
+                        _mm256_loadu_si256(q.bias.as_ptr().add(8 * c2) as *const _),
+                    );
+                    let f = _mm256_mul_ps(
+                        _mm256_cvtepi32_ps(v),
+                        _mm256_loadu_ps(q.mult.as_ptr().add(8 * c2)),
+                    );
+                    let f = _mm256_min_ps(_mm256_max_ps(f, zero), top);
+                    let f = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(f);
+                    _mm256_storeu_si256(
+                        res.as_mut_ptr().add(8 * c2) as *mut _,
+                        _mm256_cvttps_epi32(f),
+                    );
+                }
+            }
+            let o = ((y + 1) * k.out_wp + x + 1) * CHANNELS;
+            for (d, &r) in out[o..o + CHANNELS].iter_mut().zip(&res) {
+                *d = r as u8;
+            }
+        }
+    }
+}
+
+/// fc accumulators `acc[m] = sum_j w[m, j] x[j]` (wrapping int32), VNNI; `w` is `[M][kp]`,
+/// `x` has `kp` bytes, `kp` a multiple of 64. Four rows at a time share the loads of `x`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+pub(super) fn fc_vnni(w: &[i8], x: &[u8], acc: &mut [i32]) {
+    let (kp, m) = (x.len(), acc.len());
+    assert!(kp % 64 == 0 && w.len() == m * kp);
+    let mut r = 0;
+    while r + 4 <= m {
+        fc_rows_vnni::<4>(w, x, acc, r);
+        r += 4;
+    }
+    while r < m {
+        fc_rows_vnni::<1>(w, x, acc, r);
+        r += 1;
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+#[inline]
+fn fc_rows_vnni<const R: usize>(w: &[i8], x: &[u8], acc: &mut [i32], r: usize) {
+    let kp = x.len();
+    assert!((r + R) * kp <= w.len() && r + R <= acc.len());
+    let mut s = [_mm512_setzero_si512(); R];
+    let mut j = 0;
+    while j < kp {
+        // SAFETY: j + 64 <= kp (kp is a multiple of 64) and rows r .. r + R are within w.
+        unsafe {
+            let xv = _mm512_loadu_si512(x.as_ptr().add(j) as *const _);
+            for q in 0..R {
+                let wv = _mm512_loadu_si512(w.as_ptr().add((r + q) * kp + j) as *const _);
+                s[q] = _mm512_dpbusd_epi32(s[q], xv, wv);
+            }
+        }
+        j += 64;
+    }
+    for q in 0..R {
+        acc[r + q] = _mm512_reduce_add_epi32(s[q]);
+    }
+}
+
+/// As [`fc_vnni`] with AVX2 (`kp` a multiple of 16).
+#[target_feature(enable = "avx2")]
+pub(super) fn fc_avx2(w: &[i8], x: &[u8], acc: &mut [i32]) {
+    let (kp, m) = (x.len(), acc.len());
+    assert!(kp % 16 == 0 && w.len() == m * kp);
+    let mut r = 0;
+    while r + 4 <= m {
+        fc_rows_avx2::<4>(w, x, acc, r);
+        r += 4;
+    }
+    while r < m {
+        fc_rows_avx2::<1>(w, x, acc, r);
+        r += 1;
+    }
+}
+
+#[target_feature(enable = "avx2")]
+#[inline]
+fn fc_rows_avx2<const R: usize>(w: &[i8], x: &[u8], acc: &mut [i32], r: usize) {
+    let kp = x.len();
+    assert!((r + R) * kp <= w.len() && r + R <= acc.len());
+    let mut s = [_mm256_setzero_si256(); R];
+    let mut j = 0;
+    while j < kp {
+        // SAFETY: j + 16 <= kp (kp is a multiple of 16) and rows r .. r + R are within w.
+        unsafe {
+            let xv = _mm256_cvtepu8_epi16(_mm_loadu_si128(x.as_ptr().add(j) as *const _));
+            for q in 0..R {
+                let wv = _mm_loadu_si128(w.as_ptr().add((r + q) * kp + j) as *const _);
+                s[q] = _mm256_add_epi32(s[q], _mm256_madd_epi16(xv, _mm256_cvtepi8_epi16(wv)));
+            }
+        }
+        j += 16;
+    }
+    for q in 0..R {
+        let v = _mm_add_epi32(
+            _mm256_castsi256_si128(s[q]),
+            _mm256_extracti128_si256::<1>(s[q]),
+        );
+        let v = _mm_add_epi32(v, _mm_shuffle_epi32::<0b01_00_11_10>(v));
+        let v = _mm_add_epi32(v, _mm_shuffle_epi32::<0b10_11_00_01>(v));
+        acc[r + q] = _mm_cvtsi128_si32(v);
+    }
+}
