@@ -44,6 +44,13 @@ def cmd_presets(args: argparse.Namespace) -> int:
             f"{c.actuators_across} actuators across, beta {c.beta:.3g}, photons {c.photons:g}, "
             f"hash {c.hash()}"
         )
+        try:
+            from .reproduce import PLANS, describe_plan
+        except ImportError:  # pragma: no cover - a partial install
+            continue
+        if name in PLANS:
+            for line in describe_plan(name):
+                print(line)
     return 0
 
 
@@ -92,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     # Subcommands provided by other modules register themselves here.
-    for mod in ("dataset",):
+    for mod in ("dataset", "reproduce"):
         try:
             m = __import__(f"nlwfs.{mod}", fromlist=["add_cli"])
         except ImportError:
