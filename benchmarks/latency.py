@@ -296,10 +296,15 @@ def make_contenders(ctx: dict[str, Any], notes: list[str]) -> list[Contender]:
     out: list[Contender] = []
     for t in THREADS:
         # -- nlwfs ---------------------------------------------------------------------------
-        for prec in ("fp32", "int8"):
+        variants = [
+            ("fp32", ctx["mvm"], "nlwfs fp32"),
+            ("int8", ctx["mvm"], "nlwfs int8"),
+            ("int8", ctx["mvm_int16"], "nlwfs int8 (MVM int16)"),
+        ]
+        for prec, mvm_v, label in variants:
             try:
                 rec = nlwfs.Reconstructor.load(
-                    ctx["model_path"], mvm=ctx["mvm"], precision=prec, threads=t
+                    ctx["model_path"], mvm=mvm_v, precision=prec, threads=t
                 )
                 rec.reconstruct(frames[0])
             except ValueError as e:
@@ -311,7 +316,7 @@ def make_contenders(ctx: dict[str, Any], notes: list[str]) -> list[Contender]:
                 raise
             out.append(
                 Contender(
-                    f"nlwfs {prec}",
+                    label,
                     "cnn+mvm",
                     t,
                     lambda i, rec=rec: rec.reconstruct(frames[i]),
@@ -660,6 +665,7 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
         "blas": blas,
         "model_path": model_path,
         "mvm": mvm,
+        "mvm_int16": nlwfs.Mvm.load(mvm_path, precision="int16"),
         "onnx_fp32": onnx_fp32,
         "onnx_int8": onnx_int8,
         "no_spin": args.no_spin,
