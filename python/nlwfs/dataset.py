@@ -255,7 +255,7 @@ def highorder_phase(
     shape[(np.abs(f)[:, None] < fc) & (np.abs(f)[None, :] < fc)] = 0.0
     # sqrt(PSD) df without r0: phase = Re(ifft2(c sqrt(0.023 r0^-5/3 shape) df)) big^2.
     amp = np.sqrt(0.023 * shape) / (big * dx) * big * big
-    mask = _pupil_mask(config)
+    mask, q = _dm_basis(config)
     lo, hi = spec["r0_range_m"]
     log_lo, log_span = math.log(lo), math.log(hi) - math.log(lo)
     scale = (config.wavelength_m / config.r0_wavelength_m) ** 1.2
@@ -274,7 +274,6 @@ def highorder_phase(
     # Remove what the DM (and piston) can fit, for all samples at once (BLAS-3).
     sel = np.flatnonzero(r0s > 0)
     if sel.size:
-        q = _dm_basis(config)
         v = out[sel][:, mask].astype(np.float64)
         v -= (v @ q) @ q.T
         w = np.zeros((sel.size, n, n), np.float32)
@@ -283,17 +282,17 @@ def highorder_phase(
     return r0s, out
 
 
-_basis_cache: dict[str, NDArray[np.float64]] = {}
+_basis_cache: dict[str, tuple[NDArray[np.bool_], NDArray[np.float64]]] = {}
 _basis_lock = threading.Lock()
 
 
-def _dm_basis(config: Config) -> NDArray[np.float64]:
-    """Orthonormal basis ``(n_pupil_pixels, rank)`` of the DM's influence functions (and
-    piston) over the pupil, cached per sensor configuration."""
+def _dm_basis(config: Config) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """The pupil mask ``(n, n)`` and an orthonormal basis ``(n_pupil_pixels, rank)`` of the
+    DM's influence functions (and piston) over it, cached per sensor configuration."""
     key = config.sensor_hash()
     with _basis_lock:
-        q = _basis_cache.get(key)
-        if q is None:
+        hit = _basis_cache.get(key)
+        if hit is None:
             from .simulator import Simulator
 
             sim = Simulator(config)
@@ -309,16 +308,10 @@ def _dm_basis(config: Config) -> NDArray[np.float64]:
             lam, vec = np.linalg.eigh(f.T @ f)
             keep = lam > 1e-10 * lam[-1]
             q = np.ascontiguousarray((f @ vec[:, keep]) / np.sqrt(lam[keep]))
+            hit = (mask, q)
             _basis_cache.clear()
-            _basis_cache[key] = q
-        return q
-
-
-def _pupil_mask(config: Config) -> NDArray[np.bool_]:
-    n = config.pupil_pixels
-    x = (np.arange(n) + 0.5) / n - 0.5
-    r2 = x[:, None] ** 2 + x[None, :] ** 2
-    return r2 <= 0.25 * (1 + 1e-12)
+            _basis_cache[key] = hit
+        return hit
 
 
 # -- store metadata -----------------------------------------------------------------------------

@@ -23,6 +23,7 @@ use crate::cnn::{CnnForward, CnnInt8Forward, CnnMode, CnnModel};
 use crate::error::{Error, Result};
 use crate::grid::Grid;
 use crate::mvm::{FastMvm, FastMvmOptions, Precision as MvmPrecision};
+use crate::simulator::{gather_valid, normalized_differences};
 
 /// What the reconstructor computes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -326,7 +327,7 @@ impl RealtimeReconstructor {
         }
         let mut vector = std::mem::take(&mut self.vector);
         if self.mvm.is_some() {
-            gather(&self.spec.valid_idx, n2, s, &mut vector);
+            gather_valid(&self.spec.valid_idx, s, &mut vector);
         }
         let r = self.run(s, &vector, out);
         self.vector = vector;
@@ -348,7 +349,7 @@ impl RealtimeReconstructor {
             return Err(Error::value("pupil images", "negative intensity"));
         }
         let mut map = std::mem::take(&mut self.map);
-        normalized_differences(&self.spec.valid_idx, n2, images, &mut map);
+        normalized_differences(&self.spec.valid_idx, images, &mut map);
         let r = self.reconstruct(&map, out);
         self.map = map;
         r
@@ -409,31 +410,6 @@ impl Reconstructor for RealtimeReconstructor {
             return Err(Error::shape("coefficients", self.spec.num_modes, out.len()));
         }
         self.run(input.map, input.vector, out)
-    }
-}
-
-/// Valid pixels of the x map then the y map of `s` (`2 n2`) into `out` (`2 n_valid`).
-fn gather(valid_idx: &[usize], n2: usize, s: &[f32], out: &mut [f32]) {
-    let nv = valid_idx.len();
-    for dir in 0..2 {
-        let src = &s[dir * n2..(dir + 1) * n2];
-        for (o, &k) in out[dir * nv..(dir + 1) * nv].iter_mut().zip(valid_idx) {
-            *o = src[k];
-        }
-    }
-}
-
-/// `(I+ - I-) / (I+ + I-)` per direction on the valid pixels, 0 elsewhere and at zero flux.
-fn normalized_differences(valid_idx: &[usize], n2: usize, images: &[f32], out: &mut [f32]) {
-    out.fill(0.0);
-    for dir in 0..2 {
-        let ip = &images[2 * dir * n2..(2 * dir + 1) * n2];
-        let im = &images[(2 * dir + 1) * n2..(2 * dir + 2) * n2];
-        let o = &mut out[dir * n2..(dir + 1) * n2];
-        for &k in valid_idx {
-            let s = ip[k] + im[k];
-            o[k] = if s > 0.0 { (ip[k] - im[k]) / s } else { 0.0 };
-        }
     }
 }
 

@@ -144,16 +144,7 @@ impl Simulator {
         if out.len() != 2 * no2 {
             return Err(Error::shape("measurement", 2 * no2, out.len()));
         }
-        out.fill(0.0);
-        for dir in 0..2 {
-            let ip = &images[2 * dir * no2..(2 * dir + 1) * no2];
-            let im = &images[(2 * dir + 1) * no2..(2 * dir + 2) * no2];
-            let o = &mut out[dir * no2..(dir + 1) * no2];
-            for &k in &self.valid_idx {
-                let s = ip[k] + im[k];
-                o[k] = if s > 0.0 { (ip[k] - im[k]) / s } else { 0.0 };
-            }
-        }
+        normalized_differences(&self.valid_idx, images, out);
         Ok(())
     }
 
@@ -199,10 +190,27 @@ impl Simulator {
         ws: &mut Workspace,
         out: &mut [f32],
     ) -> Result<()> {
+        self.measure_with_into(coeffs, None, photons, rng, ws, out)
+    }
+
+    /// [`Simulator::measure_into`] of the DM phase plus `extra` (rad, `n x n`), if given.
+    fn measure_with_into(
+        &self,
+        coeffs: &[f32],
+        extra: Option<&[f32]>,
+        photons: Option<f64>,
+        rng: Option<&mut ChaCha8Rng>,
+        ws: &mut Workspace,
+        out: &mut [f32],
+    ) -> Result<()> {
         self.check_coeffs(coeffs)?;
         let mut phase = std::mem::take(&mut ws.phase);
-        self.dm.phase_into(coeffs, &mut phase)?;
-        let r = self.measure_phase_into(&phase, photons, rng, ws, out);
+        let r = self.dm.phase_into(coeffs, &mut phase).and_then(|_| {
+            if let Some(e) = extra {
+                phase.iter_mut().zip(e).for_each(|(p, &x)| *p += x);
+            }
+            self.measure_phase_into(&phase, photons, rng, ws, out)
+        });
         ws.phase = phase;
         r
     }
@@ -262,19 +270,8 @@ impl Simulator {
                 || self.workspace(),
                 |ws, (i, (c, o))| {
                     let mut rng = stream_rng(seed, first_index + i as u64);
-                    match extra {
-                        None => self.measure_into(c, photons, Some(&mut rng), ws, o),
-                        Some(e) => {
-                            self.check_coeffs(c)?;
-                            let mut phase = std::mem::take(&mut ws.phase);
-                            self.dm.phase_into(c, &mut phase)?;
-                            let e = &e[i * np..(i + 1) * np];
-                            phase.iter_mut().zip(e).for_each(|(p, &x)| *p += x);
-                            let r = self.measure_phase_into(&phase, photons, Some(&mut rng), ws, o);
-                            ws.phase = phase;
-                            r
-                        }
-                    }
+                    let e = extra.map(|e| &e[i * np..(i + 1) * np]);
+                    self.measure_with_into(c, e, photons, Some(&mut rng), ws, o)
                 },
             )
             .collect::<Result<()>>()
@@ -293,12 +290,7 @@ impl Simulator {
                 out.len(),
             ));
         }
-        let nv = self.valid_idx.len();
-        for dir in 0..2 {
-            for (j, &k) in self.valid_idx.iter().enumerate() {
-                out[dir * nv + j] = map[dir * no2 + k];
-            }
-        }
+        gather_valid(&self.valid_idx, map, out);
         Ok(())
     }
 
@@ -323,6 +315,35 @@ impl Simulator {
             }
         }
         Ok(())
+    }
+}
+
+/// Normalised differences `(I+ - I-) / (I+ + I-)` of four pupil images (`4 m^2`: x+, x-, y+, y-)
+/// into `out` (`2 m^2`, x then y) on the valid pixels `valid_idx` of one `m x m` map; 0 elsewhere
+/// and where `I+ + I- = 0`. Lengths must already be checked.
+pub(crate) fn normalized_differences(valid_idx: &[usize], images: &[f32], out: &mut [f32]) {
+    let no2 = out.len() / 2;
+    out.fill(0.0);
+    for dir in 0..2 {
+        let ip = &images[2 * dir * no2..(2 * dir + 1) * no2];
+        let im = &images[(2 * dir + 1) * no2..(2 * dir + 2) * no2];
+        let o = &mut out[dir * no2..(dir + 1) * no2];
+        for &k in valid_idx {
+            let s = ip[k] + im[k];
+            o[k] = if s > 0.0 { (ip[k] - im[k]) / s } else { 0.0 };
+        }
+    }
+}
+
+/// The measurement vector (valid pixels of the x map, then of the y map) of `map` (`2 m^2`)
+/// into `out` (`2 valid_idx.len()`). Lengths must already be checked.
+pub(crate) fn gather_valid(valid_idx: &[usize], map: &[f32], out: &mut [f32]) {
+    let no2 = map.len() / 2;
+    let nv = valid_idx.len();
+    for dir in 0..2 {
+        for (o, &k) in out[dir * nv..(dir + 1) * nv].iter_mut().zip(valid_idx) {
+            *o = map[dir * no2 + k];
+        }
     }
 }
 

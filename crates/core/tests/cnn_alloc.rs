@@ -1,47 +1,13 @@
 //! `CnnForward::forward` and `CnnInt8Forward::forward` perform no heap allocation (counting
 //! global allocator).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use nlwfs_core::cnn::{
     random_model_bytes, random_model_bytes_calibrated, CnnForward, CnnInt8Forward, CnnIsa, CnnMode,
     CnnModel, Int8Isa, Int8Options,
 };
 
-struct Counting;
-
-thread_local! {
-    /// Counting is per thread: only the thread under test counts its allocations, so the
-    /// tests of this binary (and the harness) can run concurrently.
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCS: Cell<usize> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards to the system allocator, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCS.with(|a| a.set(a.get() + 1));
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCS.with(|a| a.set(a.get() + 1));
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+mod common;
+use common::allocations;
 
 #[test]
 fn cnn_forward_does_not_allocate() {
@@ -57,16 +23,15 @@ fn cnn_forward_does_not_allocate() {
         for isa in [CnnIsa::Portable, CnnIsa::Avx2, CnnIsa::Avx512] {
             let mut fwd = CnnForward::with_isa(&model, isa);
             fwd.forward(&input, &mut out).unwrap();
-            ALLOCS.with(|a| a.set(0));
-            COUNTING.with(|c| c.set(true));
-            let mut ok = true;
-            for _ in 0..10 {
-                ok &= fwd.forward(&input, &mut out).is_ok();
-            }
-            let nan_rejected = fwd.forward(&bad, &mut out).is_err();
-            COUNTING.with(|c| c.set(false));
+            let ((ok, nan_rejected), allocs) = allocations(|| {
+                let mut ok = true;
+                for _ in 0..10 {
+                    ok &= fwd.forward(&input, &mut out).is_ok();
+                }
+                (ok, fwd.forward(&bad, &mut out).is_err())
+            });
             assert!(ok && nan_rejected);
-            assert_eq!(ALLOCS.with(Cell::get), 0, "n={n} {:?} allocated", fwd.isa());
+            assert_eq!(allocs, 0, "n={n} {:?} allocated", fwd.isa());
         }
     }
 }
@@ -91,23 +56,17 @@ fn cnn_int8_forward_does_not_allocate() {
                 let mut fwd = CnnInt8Forward::with_options(&model, isa, opts).unwrap();
                 fwd.forward(&input, &mut out).unwrap();
                 let cap = fwd.buffer_capacity();
-                ALLOCS.with(|a| a.set(0));
-                COUNTING.with(|c| c.set(true));
-                let mut ok = true;
-                for _ in 0..10 {
-                    ok &= fwd.forward(&input, &mut out).is_ok();
-                }
-                let nan_rejected = fwd.forward(&bad, &mut out).is_err();
-                COUNTING.with(|c| c.set(false));
+                let ((ok, nan_rejected), allocs) = allocations(|| {
+                    let mut ok = true;
+                    for _ in 0..10 {
+                        ok &= fwd.forward(&input, &mut out).is_ok();
+                    }
+                    (ok, fwd.forward(&bad, &mut out).is_err())
+                });
                 // (The shape error's message allocates; checked outside the counted section.)
                 let short_rejected = fwd.forward(&input[1..], &mut out).is_err();
                 assert!(ok && nan_rejected && short_rejected);
-                assert_eq!(
-                    ALLOCS.with(Cell::get),
-                    0,
-                    "n={n} int8 {:?} allocated",
-                    fwd.isa()
-                );
+                assert_eq!(allocs, 0, "n={n} int8 {:?} allocated", fwd.isa());
                 assert_eq!(fwd.buffer_capacity(), cap);
             }
         }

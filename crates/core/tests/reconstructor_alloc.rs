@@ -1,8 +1,6 @@
 //! `RealtimeReconstructor::reconstruct` (MVM, CNN+MVM, raw images; 1 and 2 threads) performs
 //! no heap allocation once built (counting global allocator, per thread).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::sync::Arc;
 
 use nlwfs_core::cnn::{random_model_bytes, CnnMode, CnnModel};
@@ -10,37 +8,8 @@ use nlwfs_core::grid::Grid;
 use nlwfs_core::mvm::Precision;
 use nlwfs_core::reconstructor::{CnnPrecision, Mode, MvmWeights, ReconstructorSpec};
 
-struct Counting;
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCS: Cell<usize> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards to the system allocator, only counting calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCS.with(|a| a.set(a.get() + 1));
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCS.with(|a| a.set(a.get() + 1));
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+mod common;
+use common::allocations;
 
 #[test]
 fn reconstruct_does_not_allocate() {
@@ -75,22 +44,18 @@ fn reconstruct_does_not_allocate() {
             let mut rec = spec.build().unwrap();
             rec.reconstruct(&map, &mut out).unwrap();
             rec.reconstruct_images(&images, &mut out).unwrap();
-            ALLOCS.with(|a| a.set(0));
-            COUNTING.with(|c| c.set(true));
-            let mut ok = true;
-            for _ in 0..20 {
-                ok &= rec.reconstruct(&map, &mut out).is_ok();
-                ok &= rec.reconstruct_images(&images, &mut out).is_ok();
-            }
-            COUNTING.with(|c| c.set(false));
+            let (ok, allocs) = allocations(|| {
+                let mut ok = true;
+                for _ in 0..20 {
+                    ok &= rec.reconstruct(&map, &mut out).is_ok();
+                    ok &= rec.reconstruct_images(&images, &mut out).is_ok();
+                }
+                ok
+            });
             assert!(ok);
             let mode = spec.mode();
             assert!(matches!(mode, Mode::Mvm | Mode::CnnMvm));
-            assert_eq!(
-                ALLOCS.with(Cell::get),
-                0,
-                "{mode:?}, {threads} threads allocated"
-            );
+            assert_eq!(allocs, 0, "{mode:?}, {threads} threads allocated");
         }
     }
 }
