@@ -14,7 +14,15 @@ pub fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
-/// Define a kernel once, with a portable version and an AVX2 version dispatched at run time.
+/// Whether this CPU runs the AVX-512 variants (AVX-512F with AVX2 and FMA).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && has_avx2_fma()
+}
+
+/// Define a kernel once, with a portable version and AVX2 and AVX-512 versions dispatched at
+/// run time (the same code compiled three times, so the results are bit-identical).
 macro_rules! dispatched {
     ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
         $(#[$m])*
@@ -23,8 +31,14 @@ macro_rules! dispatched {
             fn imp($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
             {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                unsafe fn avx512($($arg: $ty),*) { imp($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) { imp($($arg),*) }
+                if $crate::kernels::has_avx512() {
+                    // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (checked just above).
+                    return unsafe { avx512($($arg),*) };
+                }
                 if $crate::kernels::has_avx2_fma() {
                     // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                     return unsafe { avx2($($arg),*) };
@@ -51,13 +65,18 @@ pub fn sincos(x: f32) -> (f32, f32) {
     let z = r * r;
     let s = r + r * z * (-1.666_665_5e-1 + z * (8.332_161e-3 + z * -1.951_529_6e-4));
     let c = 1.0 - 0.5 * z + z * z * (4.166_664_6e-2 + z * (-1.388_731_6e-3 + z * 2.443_315_7e-5));
-    // Quadrant fix-up in arithmetic form (no selects), so that loops vectorise.
-    let q = n as i32;
-    let swap = (q & 1) as f32;
+    // Quadrant fix-up in float arithmetic (no selects, no float-to-int conversion, which LLVM
+    // scalarises for its saturating semantics), so that loops vectorise. `n` is a whole number;
+    // `m4 = n mod 4` in {0, 1, 2, 3}, as two's-complement bits for negative `n`.
+    let m4 = n - 4.0 * (n * 0.25).floor();
+    let half = (m4 * 0.5).floor();
+    let swap = m4 - 2.0 * half;
     let ss = s + swap * (c - s);
     let cc = c + swap * (s - c);
-    let sin = ss * (1 - (q & 2)) as f32;
-    let cos = cc * (1 - (q.wrapping_add(1) & 2)) as f32;
+    let hc = ((m4 + 1.0) * 0.5).floor();
+    let hc = hc - 2.0 * (hc * 0.5).floor();
+    let sin = ss * (1.0 - 2.0 * half);
+    let cos = cc * (1.0 - 2.0 * hc);
     (sin, cos)
 }
 
@@ -69,6 +88,28 @@ dispatched! {
             let (s, c) = sincos(phase[i] + tw[i] + tw0);
             out[i] = Complex32::new(amp[i] * c, amp[i] * s);
         }
+    }
+}
+
+/// Whether every value of `x` is finite (no early exit, so that it vectorises).
+pub fn all_finite(x: &[f32]) -> bool {
+    let mut ok = true;
+    all_finite_into(x, std::slice::from_mut(&mut ok));
+    ok
+}
+
+dispatched! {
+    fn all_finite_into(x: &[f32], ok: &mut [bool]) {
+        // |v| < inf is false for NaN and +-inf; count the failures in blocks.
+        let mut bad = 0u32;
+        for c in x.chunks(64) {
+            let mut b = 0u32;
+            for v in c {
+                b += u32::from(v.abs() >= f32::INFINITY || v.is_nan());
+            }
+            bad += b;
+        }
+        ok[0] = bad == 0;
     }
 }
 
@@ -84,6 +125,21 @@ dispatched! {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn all_finite_finds_every_bad_value() {
+        let mut x = vec![1.5f32; 1000];
+        assert!(all_finite(&x));
+        assert!(all_finite(&[]));
+        for &bad in &[f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            for &i in &[0usize, 63, 64, 999] {
+                x[i] = bad;
+                assert!(!all_finite(&x), "{bad} at {i}");
+                x[i] = f32::MAX;
+                assert!(all_finite(&x));
+            }
+        }
+    }
 
     #[test]
     fn sincos_matches_std() {

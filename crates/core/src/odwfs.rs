@@ -48,6 +48,8 @@ pub struct Odwfs {
     q_out: usize,
     amp: Vec<f32>,
     active_rows: Vec<usize>,
+    /// Per active row, the column range `[start, end)` holding the aperture's nonzero samples.
+    spans: Vec<(usize, usize)>,
     tw: Vec<f32>,
     w: Vec<Complex32>,
     t_plus: Vec<f32>,
@@ -133,8 +135,17 @@ impl Odwfs {
         if npix <= 0.0 {
             return Err(Error::config("diameter_m", "the aperture holds no pixel"));
         }
-        let active_rows = (0..n)
+        let active_rows: Vec<usize> = (0..n)
             .filter(|&y| amp[y * n..(y + 1) * n].iter().any(|&a| a != 0.0))
+            .collect();
+        let spans = active_rows
+            .iter()
+            .map(|&y| {
+                let row = &amp[y * n..(y + 1) * n];
+                let start = row.iter().position(|&a| a != 0.0).unwrap_or(0);
+                let end = n - row.iter().rev().position(|&a| a != 0.0).unwrap_or(0);
+                (start, end)
+            })
             .collect();
         // Stage-1 pre-twiddle exp(+2 pi i k c_M / P), c_M = (M - 1)/2, reduced exactly.
         let tw = (0..n)
@@ -189,6 +200,7 @@ impl Odwfs {
             q_out,
             amp,
             active_rows,
+            spans,
             tw,
             w,
             t_plus,
@@ -248,14 +260,17 @@ impl Odwfs {
         let (n, p, m) = (self.n, self.p, self.m);
         for (ri, &y) in self.active_rows.iter().enumerate() {
             let row = &mut ws.rows[ri * p..(ri + 1) * p];
+            // exp(i phase) on the aperture's span only; zero elsewhere and in the padding.
+            let (a, b) = self.spans[ri];
+            row[..a].fill(Complex32::default());
             kernels::cis_row(
-                &phase[y * n..(y + 1) * n],
-                &self.tw,
+                &phase[y * n + a..y * n + b],
+                &self.tw[a..b],
                 self.tw[y],
-                &self.amp[y * n..(y + 1) * n],
-                &mut row[..n],
+                &self.amp[y * n + a..y * n + b],
+                &mut row[a..b],
             );
-            row[n..].fill(Complex32::default());
+            row[b..].fill(Complex32::default());
         }
         self.fft_p
             .process_with_scratch(&mut ws.rows, &mut ws.scratch);
@@ -367,7 +382,7 @@ impl Odwfs {
         if out.len() != 4 * no2 {
             return Err(Error::shape("pupil_images", 4 * no2, out.len()));
         }
-        if phase.iter().any(|v| !v.is_finite()) {
+        if !kernels::all_finite(phase) {
             return Err(Error::NonFinite("phase"));
         }
         self.focal(phase, ws);
@@ -383,7 +398,7 @@ impl Odwfs {
     /// input light per focal pixel (before the filters and the beam split).
     pub fn focal_intensity(&self, phase: &[f32], ws: &mut OdwfsWorkspace) -> Result<Vec<f32>> {
         self.check_phase(phase)?;
-        if phase.iter().any(|v| !v.is_finite()) {
+        if !kernels::all_finite(phase) {
             return Err(Error::NonFinite("phase"));
         }
         self.focal(phase, ws);
