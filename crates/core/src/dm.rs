@@ -11,8 +11,23 @@
 //! wavelength per unit influence function, so the DM phase is `phi = sum_i c_i f_i`.
 //!
 //! Actuators that share a sub-pixel offset relative to the pupil grid (all of them when the pitch
-//! is a whole number of pixels) share one precomputed kernel patch; the phase is built by adding
-//! `c_i * patch` row by row (a vectorised axpy), about 2 M multiply-adds at paper size.
+//! is a whole number of pixels) share one precomputed kernel patch.
+//!
+//! Two evaluation paths give the same result up to float rounding (~1e-7 relative):
+//!
+//! * **Regular (polyphase) path**, used when every actuator shares one kernel and the pitch is a
+//!   whole number `P` of pixels (both presets: `P = 8`). With `x = c_off + P qx + px`
+//!   (`0 <= px < P`) and likewise for rows, each output pixel is
+//!   `phi[y][x] = sum_{t, u} C[qy - t][qx - u] * K[P t + py][P u + px]` over a few taps (at
+//!   paper size 6 x 6, of which 31.5 per pixel on average are nonzero). The coefficient rows are
+//!   upsampled (each value repeated `P` times) into a small aligned stack ring, so that a tap is
+//!   one load, one multiply and one add per vector of output pixels, accumulated in registers
+//!   (128 pixels per block with AVX-512) and written once. The adjoint runs the same taps the
+//!   other way round, one band of `P` pupil rows at a time. Kernels are compiled portable, AVX2
+//!   and AVX-512, all with the same operations in the same order (bit-identical results).
+//! * **General path**: adds `c_i * patch` row by row (a vectorised axpy per patch row, about 2 M
+//!   multiply-adds at paper size); used for irregular layouts and for sparse coefficient vectors
+//!   (single-actuator pokes), where it only touches the nonzero patches.
 
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
@@ -45,6 +60,8 @@ pub struct DeformableMirror {
     positions: Vec<(f64, f64)>,
     kernels: Vec<Kernel>,
     placements: Vec<Placement>,
+    /// Polyphase form of the same operator, when the layout is regular (see the module docs).
+    regular: Option<Regular>,
 }
 
 impl DeformableMirror {
@@ -138,11 +155,17 @@ impl DeformableMirror {
             };
             placements.push(Placement { kernel, row0, col0 });
         }
+        let pitch_px = cfg
+            .pupil_pixels
+            .is_multiple_of(na)
+            .then_some(cfg.pupil_pixels / na);
+        let regular = pitch_px.and_then(|p| Regular::new(p, &kernels, &placements));
         Ok(DeformableMirror {
             grid,
             positions,
             kernels,
             placements,
+            regular,
         })
     }
 
@@ -170,14 +193,54 @@ impl DeformableMirror {
         if out.len() != n * n {
             return Err(Error::shape("phase", n * n, out.len()));
         }
-        out.fill(0.0);
-        self.add_phase(coeffs, out);
+        self.apply(self.path_for(coeffs), coeffs, out, false);
         Ok(())
     }
 
     /// `out += sum_i coeffs[i] * f_i` (lengths checked by the caller).
+    #[cfg_attr(not(test), allow(dead_code))]
     pub(crate) fn add_phase(&self, coeffs: &[f32], out: &mut [f32]) {
-        add_patches(self.grid.n, &self.kernels, &self.placements, coeffs, out);
+        self.apply(self.path_for(coeffs), coeffs, out, true);
+    }
+
+    /// The faster path for this coefficient vector: the regular one unless it does not apply or
+    /// fewer than 1/4 of the coefficients are nonzero (the general path skips zero actuators, so
+    /// it wins for pokes and other sparse vectors).
+    fn path_for(&self, coeffs: &[f32]) -> Path {
+        match self.regular {
+            Some(_) if coeffs.iter().filter(|&&c| c != 0.0).count() * 4 >= coeffs.len() => {
+                Path::Regular(Isa::best())
+            }
+            _ => Path::General,
+        }
+    }
+
+    /// `out = phi` (or `out += phi` when `accumulate`) on path `path` (lengths already checked;
+    /// falls back to the general path when the regular one does not apply).
+    fn apply(&self, path: Path, coeffs: &[f32], out: &mut [f32], accumulate: bool) {
+        let n = self.grid.n;
+        match (path, &self.regular) {
+            (Path::Regular(isa), Some(reg)) => {
+                regular_phase(isa, isa.vectors(), n, reg, coeffs, out, accumulate)
+            }
+            _ => {
+                if !accumulate {
+                    out.fill(0.0);
+                }
+                add_patches(n, &self.kernels, &self.placements, coeffs, out);
+            }
+        }
+    }
+
+    /// Adjoint on path `path` (lengths already checked).
+    fn apply_adjoint(&self, path: Path, phase: &[f32], weight: &[f32], out: &mut [f32]) {
+        let n = self.grid.n;
+        match (path, &self.regular) {
+            (Path::Regular(isa), Some(reg)) if reg.adj_strip > 0 => {
+                regular_adjoint(isa, isa.vectors(), n, reg, phase, weight, out)
+            }
+            _ => project_patches(n, &self.kernels, &self.placements, phase, weight, out),
+        }
     }
 
     /// Adjoint of the DM: `out[i] = sum_pixels f_i * weight * phase` (`out`: `n_act`).
@@ -189,7 +252,11 @@ impl DeformableMirror {
         if out.len() != self.num_actuators() {
             return Err(Error::shape("coeffs", self.num_actuators(), out.len()));
         }
-        project_patches(n, &self.kernels, &self.placements, phase, weight, out);
+        let path = match self.regular {
+            Some(_) => Path::Regular(Isa::best()),
+            None => Path::General,
+        };
+        self.apply_adjoint(path, phase, weight, out);
         Ok(())
     }
 
@@ -328,6 +395,606 @@ kernels::dispatched! {
     }
 }
 
+/// Which evaluation path to use (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Path {
+    /// Patch-by-patch axpy (any layout).
+    General,
+    /// Polyphase taps, compiled for the given instruction set.
+    Regular(Isa),
+}
+
+/// Instruction sets the regular-path kernels are compiled for. All variants run the same
+/// operations in the same order (no `mul_add`), so they give bit-identical results.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Isa {
+    Portable,
+    Avx2,
+    Avx512,
+}
+
+impl Isa {
+    /// The widest variant this CPU runs.
+    fn best() -> Isa {
+        if has_avx512() {
+            Isa::Avx512
+        } else if has_avx2() {
+            Isa::Avx2
+        } else {
+            Isa::Portable
+        }
+    }
+
+    /// `LANES`-wide vectors per register block: what fits the register file next to the tap
+    /// vector and temporaries (8 zmm; 8 ymm = 4 x 16 floats; 8 xmm = 2 x 16 floats).
+    fn vectors(self) -> usize {
+        match self {
+            Isa::Avx512 => 8,
+            Isa::Avx2 => 4,
+            Isa::Portable => 2,
+        }
+    }
+
+    /// Every variant this CPU runs.
+    #[cfg(test)]
+    fn available() -> Vec<Isa> {
+        let mut v = vec![Isa::Portable];
+        if has_avx2() {
+            v.push(Isa::Avx2);
+        }
+        if has_avx512() {
+            v.push(Isa::Avx512);
+        }
+        v
+    }
+}
+
+/// Whether this CPU runs the AVX2 + FMA variants.
+#[inline]
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        kernels::has_avx2_fma()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether this CPU runs the AVX-512F variants.
+#[inline]
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        kernels::has_avx2_fma() && std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Like [`kernels::dispatched!`], with an AVX-512F variant as well and the variant chosen by an
+/// explicit leading `isa: Isa` argument (falling back to a narrower one when the CPU lacks it).
+macro_rules! multiversioned {
+    ($(#[$m:meta])* fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
+        $(#[$m])*
+        fn $name(isa: Isa, $($arg: $ty),*) {
+            #[inline(always)]
+            fn imp($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                unsafe fn avx512($($arg: $ty),*) { imp($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) { imp($($arg),*) }
+                if isa == Isa::Avx512 && has_avx512() {
+                    // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (checked just above).
+                    return unsafe { avx512($($arg),*) };
+                }
+                if isa != Isa::Portable && has_avx2() {
+                    // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            let _ = isa;
+            imp($($arg),*)
+        }
+    };
+}
+
+/// Vector width (floats) of one tap load: a 512-bit register.
+const LANES: usize = 16;
+/// Most `LANES`-wide vectors of output accumulated together in registers.
+const MAX_VECTORS: usize = 8;
+/// Largest register block (pixels).
+const MAX_BLOCK: usize = MAX_VECTORS * LANES;
+/// Pupil columns per pass of the phase (a multiple of `MAX_BLOCK`).
+const STRIP: usize = 128;
+/// Most upsampled columns per pass of the adjoint (a multiple of `MAX_BLOCK`).
+const ADJ_STRIP: usize = 256;
+/// Largest number of taps per axis (`ceil(kernel width / P)`) the regular path supports.
+const MAX_TAPS: usize = 12;
+/// Largest `P * (taps - 1)` (pixels) the regular path supports.
+const MAX_REACH: usize = 128;
+/// Row length of the phase's ring of upsampled coefficient rows (a multiple of `LANES`). The
+/// ring, `4 ROW MAX_TAPS` floats, is 48 KiB of stack.
+const ROW: usize = STRIP + MAX_REACH;
+/// Shift (floats) of the second copy of each phase ring row, which keeps tap loads aligned.
+const HALF: usize = LANES / 2;
+/// Size (floats) of the adjoint's buffer for one band of `p` weighted phase rows (32 KiB of
+/// stack, plus 12 KiB of partial sums).
+const ADJ_BAND: usize = 8 * 1024;
+
+/// Cache-line aligned stack buffer (so that aligned offsets give aligned vector loads).
+#[repr(align(64))]
+struct Aligned<T>(T);
+
+/// One tap of a register block: the tap vectors at `taps[tap..]` times the staged values
+/// `shift` floats after the block's start.
+#[derive(Debug, Clone, Copy)]
+struct Tap {
+    shift: u32,
+    tap: u32,
+}
+
+/// Polyphase description of a DM whose actuators share one kernel on a grid of integer pitch.
+///
+/// Actuator `(iy, ix)` of the `ny x nx` bounding grid has its (trimmed, `p ty x p tx`) kernel
+/// origin at pupil pixel `(r_off + p iy, c_off + p ix)`; its coefficient index is
+/// `slots[iy * nx + ix]` (`u32::MAX` for grid points without an actuator).
+#[derive(Debug, Clone)]
+struct Regular {
+    /// Pitch (pixels).
+    p: usize,
+    ny: usize,
+    nx: usize,
+    r_off: isize,
+    c_off: isize,
+    /// Taps per axis: `ceil(trimmed kernel height / p)`, `ceil(width / p)`.
+    ty: usize,
+    tx: usize,
+    /// Row-major `ny x nx` coefficient indices.
+    slots: Vec<u32>,
+    /// For each kernel row `r = p t + py` and tap column `u < tx` (row-major) the values
+    /// `K[r][p u + m % p]` for `m in 0..p + LANES`: the tap vector at phase `m0 < p` is
+    /// `[m0..m0 + LANES]`.
+    taps: Vec<f32>,
+    /// Phase schedule: the nonzero taps `(t, u)` of output row phase `py` are
+    /// `fwd[fwd_at[py]..fwd_at[py + 1]]`, `shift` locating (in the phase's ring, see
+    /// [`phase_blocks`]) upsampled column `p (tx - 1 - u)` of actuator row `qy - t`.
+    fwd: Vec<Tap>,
+    fwd_at: Vec<usize>,
+    /// Adjoint schedule: the nonzero taps `(r = p t + py, u)` of tap row `t` are
+    /// `adj[adj_at[t]..adj_at[t + 1]]`, `shift = py adj_row + p u` (the offset in the
+    /// adjoint's band buffer, see [`adjoint_blocks`]).
+    adj: Vec<Tap>,
+    adj_at: Vec<usize>,
+    /// Upsampled columns per adjoint pass (a multiple of `MAX_BLOCK`), 0 when a band does not
+    /// fit `ADJ_BAND` (the adjoint then takes the general path).
+    adj_strip: usize,
+    /// Row length of the adjoint's band buffer (a multiple of `LANES`).
+    adj_row: usize,
+}
+
+impl Regular {
+    /// The polyphase form of `placements` at pitch `p` pixels, or `None` when the layout is not
+    /// regular (several kernels, offsets not multiples of `p`) or exceeds the stack buffers.
+    fn new(p: usize, kernels: &[Kernel], placements: &[Placement]) -> Option<Regular> {
+        let [k] = kernels else { return None };
+        if p == 0 || placements.is_empty() {
+            return None;
+        }
+        let s = k.size;
+        let nonzero = |r: usize, c: usize| k.values[r * s + c] != 0.0;
+        let rows: Vec<usize> = (0..s).filter(|&r| (0..s).any(|c| nonzero(r, c))).collect();
+        let cols: Vec<usize> = (0..s).filter(|&c| (0..s).any(|r| nonzero(r, c))).collect();
+        let (&ra, &rb) = (rows.first()?, rows.last()?);
+        let (&ca, &cb) = (cols.first()?, cols.last()?);
+        let (h, w) = (rb + 1 - ra, cb + 1 - ca);
+        let (ty, tx) = (h.div_ceil(p), w.div_ceil(p));
+        let reach = p * (tx - 1);
+        if ty > MAX_TAPS || tx > MAX_TAPS || reach > MAX_REACH {
+            return None;
+        }
+        let base_r = placements.iter().map(|q| q.row0).min()?;
+        let base_c = placements.iter().map(|q| q.col0).min()?;
+        let pi = p as isize;
+        let mut cells = Vec::with_capacity(placements.len());
+        for q in placements {
+            let (dr, dc) = (q.row0 - base_r, q.col0 - base_c);
+            if dr % pi != 0 || dc % pi != 0 {
+                return None;
+            }
+            cells.push(((dr / pi) as usize, (dc / pi) as usize));
+        }
+        let ny = cells.iter().map(|c| c.0).max()? + 1;
+        let nx = cells.iter().map(|c| c.1).max()? + 1;
+        let mut slots = vec![u32::MAX; ny * nx];
+        for (i, &(iy, ix)) in cells.iter().enumerate() {
+            let slot = &mut slots[iy * nx + ix];
+            if *slot != u32::MAX {
+                return None;
+            }
+            *slot = u32::try_from(i).ok()?;
+        }
+        let kv = |r: usize, c: usize| {
+            if r < h && c < w {
+                k.values[(ra + r) * s + ca + c]
+            } else {
+                0.0
+            }
+        };
+        let stride = p + LANES;
+        let mut taps = Vec::with_capacity(ty * p * tx * stride);
+        let mut live = Vec::with_capacity(ty * p);
+        for r in 0..ty * p {
+            let zero = |t: usize| (0..p).all(|m| kv(r, p * t + m) == 0.0);
+            let lo = (0..tx).find(|&t| !zero(t)).unwrap_or(0);
+            let hi = (0..tx).rev().find(|&t| !zero(t)).map_or(0, |t| t + 1);
+            live.push(lo..hi.max(lo));
+            for t in 0..tx {
+                taps.extend((0..stride).map(|m| kv(r, p * t + m % p)));
+            }
+        }
+        let tap = |r: usize, u: usize| u32::try_from((r * tx + u) * stride).ok();
+        let (mut fwd, mut fwd_at) = (Vec::new(), vec![0]);
+        for py in 0..p {
+            for t in 0..ty {
+                for u in live[t * p + py].clone() {
+                    let (row, col) = (2 * ROW * (ty - 1 - t), p * (tx - 1 - u));
+                    let shift = if col % LANES >= HALF {
+                        row + ROW + col - HALF
+                    } else {
+                        row + col
+                    };
+                    let shift = u32::try_from(shift).ok()?;
+                    let tap = tap(t * p + py, u)?;
+                    fwd.push(Tap { shift, tap });
+                }
+            }
+            fwd_at.push(fwd.len());
+        }
+        let reach_up = reach.next_multiple_of(LANES);
+        let fit = (ADJ_BAND / p).saturating_sub(reach_up);
+        let adj_strip = fit.min(ADJ_STRIP) / MAX_BLOCK * MAX_BLOCK;
+        let adj_strip = if adj_strip >= p { adj_strip } else { 0 };
+        let adj_row = adj_strip + reach_up;
+        let (mut adj, mut adj_at) = (Vec::new(), vec![0]);
+        for t in 0..ty {
+            for py in 0..p {
+                for u in live[t * p + py].clone() {
+                    let shift = u32::try_from(py * adj_row + p * u).ok()?;
+                    adj.push(Tap {
+                        shift,
+                        tap: tap(t * p + py, u)?,
+                    });
+                }
+            }
+            adj_at.push(adj.len());
+        }
+        Some(Regular {
+            p,
+            ny,
+            nx,
+            r_off: base_r + ra as isize,
+            c_off: base_c + ca as isize,
+            ty,
+            tx,
+            slots,
+            taps,
+            fwd,
+            fwd_at,
+            adj,
+            adj_at,
+            adj_strip,
+            adj_row,
+        })
+    }
+
+    /// Upsampled coefficient row `iy` into `dst`: `dst[u] = coeffs[slot(iy, ix)]` with
+    /// `ix = floor((x0 + u - c_off) / p)`, zero off the grid or where there is no actuator.
+    #[inline(always)]
+    fn upsample_row(&self, coeffs: &[f32], iy: isize, x0: isize, dst: &mut [f32]) {
+        dst.fill(0.0);
+        if iy < 0 || iy >= self.ny as isize {
+            return;
+        }
+        let p = self.p as isize;
+        let len = dst.len() as isize;
+        let row = &self.slots[iy as usize * self.nx..(iy as usize + 1) * self.nx];
+        for (ix, &slot) in row.iter().enumerate() {
+            let a = self.c_off + p * ix as isize - x0;
+            let (lo, hi) = (a.max(0), (a + p).min(len));
+            if slot != u32::MAX && lo < hi {
+                dst[lo as usize..hi as usize].fill(coeffs[slot as usize]);
+            }
+        }
+    }
+}
+
+/// `acc[s][l] += u[s * LANES + l] * k_s[l]` for each listed vector `s`, with tap vector
+/// `k_s = taps[tap + phase[s]..][..LANES]` (`phase[0]` for all when `shared`). Written out
+/// vector by vector: as a loop over `s`, LLVM would vectorise across `s` (with gathers).
+macro_rules! tap_vectors {
+    (
+        $acc:ident, $u:ident, $taps:ident, $tap:ident, $phase:ident, $shared:expr,
+        [$($s:literal)*]
+    ) => {{
+        let at = $tap + $phase[0];
+        let k0: &[f32; LANES] = $taps[at..at + LANES].try_into().expect("tap");
+        $({
+            let k: &[f32; LANES] = if $shared {
+                k0
+            } else {
+                let at = $tap + $phase[$s];
+                $taps[at..at + LANES].try_into().expect("tap")
+            };
+            let us: &[f32; LANES] = $u[$s * LANES..($s + 1) * LANES].try_into().expect("block");
+            let a = &mut $acc[$s];
+            for l in 0..LANES {
+                a[l] += us[l] * k[l];
+            }
+        })*
+    }};
+}
+
+/// One tap on a register block of `NV` (2, 4 or 8) vectors, reading `src[at..at + NV LANES]`
+/// and the tap vectors at `taps[tap..]`: see [`tap_vectors!`].
+#[inline(always)]
+fn tap_block<const NV: usize, const SHARED: bool>(
+    acc: &mut [[f32; LANES]; NV],
+    src: &[f32],
+    at: usize,
+    taps: &[f32],
+    tap: usize,
+    phase: &[usize; NV],
+) {
+    let u = &src[at..at + NV * LANES];
+    match NV {
+        8 => tap_vectors!(acc, u, taps, tap, phase, SHARED, [0 1 2 3 4 5 6 7]),
+        4 => tap_vectors!(acc, u, taps, tap, phase, SHARED, [0 1 2 3]),
+        2 => tap_vectors!(acc, u, taps, tap, phase, SHARED, [0 1]),
+        _ => unreachable!("register blocks are 2, 4 or 8 vectors"),
+    }
+}
+
+/// Tap phases `(m0 + s LANES) mod p` of the `NV` vectors of a block whose first pixel has
+/// phase `m0 < p`.
+#[inline(always)]
+fn block_phases<const NV: usize>(p: usize, m0: usize) -> [usize; NV] {
+    let step = LANES % p;
+    let mut m = m0;
+    std::array::from_fn(|_| {
+        let here = m;
+        m += step;
+        if m >= p {
+            m -= p;
+        }
+        here
+    })
+}
+
+/// Body of [`regular_phase`] for blocks of `NV` vectors; `SHARED` when `p` divides `LANES`, so
+/// that every vector of every block uses the same tap phase.
+#[inline(always)]
+fn phase_blocks<const NV: usize, const SHARED: bool>(
+    n: usize,
+    reg: &Regular,
+    coeffs: &[f32],
+    out: &mut [f32],
+    accumulate: bool,
+) {
+    let block = NV * LANES;
+    let (p, ty) = (reg.p, reg.ty);
+    let (pi, tyi) = (p as isize, ty as isize);
+    let reach = p * (reg.tx - 1);
+    // Ring of upsampled coefficient rows, each stored twice: actuator row `iy` is at slots
+    // `iy mod ty` and `iy mod ty + ty`, so that for band `qy` the rows `qy - ty + 1 ..= qy`
+    // are consecutive from slot `(qy + 1) mod ty`. A slot is two rows of `ROW` floats: the
+    // values, then the values shifted left by `HALF`, so that every tap load of `p = 8` or 16
+    // is aligned.
+    let mut ring = Aligned([0f32; 4 * ROW * MAX_TAPS]);
+    let ring = &mut ring.0;
+    let qy_lo = (-reg.r_off).div_euclid(pi);
+    let qy_hi = (n as isize - 1 - reg.r_off).div_euclid(pi);
+    for xs in (0..n).step_by(STRIP) {
+        let blocks = (n - xs).min(STRIP).div_ceil(block);
+        // Ring rows cover pupil columns `[xs - reach, xs + blocks * block)`.
+        let len = blocks * block + reach;
+        let x_first = xs as isize - reach as isize;
+        // Tap phases of each block of the strip (the same for every row).
+        let mut phases = [[0usize; NV]; STRIP / LANES];
+        for (b, ph) in phases.iter_mut().enumerate().take(blocks) {
+            let m0 = ((xs + b * block) as isize - reg.c_off).rem_euclid(pi) as usize;
+            *ph = block_phases(p, m0);
+        }
+        for qy in qy_lo..=qy_hi {
+            // Actuator rows `qy - ty + 1 ..= qy` feed this band of `p` pupil rows.
+            let first = if qy == qy_lo { qy - tyi + 1 } else { qy };
+            for iy in first..=qy {
+                let at = 2 * ROW * iy.rem_euclid(tyi) as usize;
+                reg.upsample_row(coeffs, iy, x_first, &mut ring[at..at + len]);
+                ring.copy_within(at + HALF..at + len, at + ROW);
+                ring.copy_within(at..at + 2 * ROW, at + 2 * ROW * ty);
+            }
+            // Slot of row `qy - ty + 1` (tap `t = ty - 1`) of this band.
+            let base = 2 * ROW * ((qy + 1).rem_euclid(tyi) as usize);
+            for py in 0..p {
+                let y = reg.r_off + pi * qy + py as isize;
+                if y < 0 || y >= n as isize {
+                    continue;
+                }
+                let sched = &reg.fwd[reg.fwd_at[py]..reg.fwd_at[py + 1]];
+                let orow = &mut out[y as usize * n..(y as usize + 1) * n];
+                for (b, phase) in phases.iter().enumerate().take(blocks) {
+                    let mut acc = [[0f32; LANES]; NV];
+                    let start = base + b * block;
+                    for e in sched {
+                        let (at, tap) = (start + e.shift as usize, e.tap as usize);
+                        tap_block::<NV, SHARED>(&mut acc, ring, at, &reg.taps, tap, phase);
+                    }
+                    let x0 = xs + b * block;
+                    let m = (n - x0).min(block);
+                    let (acc, dst) = (&acc.as_flattened()[..m], &mut orow[x0..x0 + m]);
+                    if accumulate {
+                        for (o, a) in dst.iter_mut().zip(acc) {
+                            *o += *a;
+                        }
+                    } else {
+                        dst.copy_from_slice(acc);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Body of [`regular_adjoint`] for blocks of `NV` vectors (`SHARED` as in [`phase_blocks`]).
+///
+/// With `g = phase * weight`, actuator `(iy, ix)` gets `sum_{p'} A_iy[p ix + p']` over its `p`
+/// upsampled columns, where
+/// `A_iy[a] = sum_{t, py, u} K[p t + py][p u + a mod p] g[r_off + p (iy + t) + py][xa + a + p u]`.
+/// The pupil rows are visited one band of `p` rows at a time (band `qy` feeds the actuator
+/// rows `qy - t`); each band's g is staged once and the partial sums of the `ty` actuator rows
+/// in progress are kept in a small ring, so that everything stays in L1.
+#[inline(always)]
+fn adjoint_blocks<const NV: usize, const SHARED: bool>(
+    n: usize,
+    reg: &Regular,
+    phase: &[f32],
+    weight: &[f32],
+    out: &mut [f32],
+) {
+    let block = NV * LANES;
+    let (p, ty) = (reg.p, reg.ty);
+    let pi = p as isize;
+    let (strip, row_len) = (reg.adj_strip, reg.adj_row);
+    // The `p` rows of g of one band, `row_len` apart, holding pupil columns `xa + [0, row_len)`.
+    let mut band = Aligned([0f32; ADJ_BAND]);
+    let band = &mut band.0;
+    // Partial sums `A_iy` of the actuator rows in progress: row `iy` at `ADJ_STRIP (iy mod ty)`.
+    let mut sums = Aligned([0f32; ADJ_STRIP * MAX_TAPS]);
+    let sums = &mut sums.0;
+    let per_strip = strip / p;
+    for ixs in (0..reg.nx).step_by(per_strip) {
+        let nxs = (reg.nx - ixs).min(per_strip);
+        let blocks = (nxs * p).div_ceil(block);
+        // Upsampled column `a` of this strip is pupil column `xa + a`.
+        let xa = reg.c_off + pi * ixs as isize;
+        let x_lo = xa.clamp(0, n as isize) as usize;
+        let x_hi = (xa + row_len as isize).clamp(0, n as isize) as usize;
+        let (v0, v1) = ((x_lo as isize - xa) as usize, (x_hi as isize - xa) as usize);
+        let mut phases = [[0usize; NV]; ADJ_STRIP / LANES];
+        for (b, ph) in phases.iter_mut().enumerate().take(blocks) {
+            *ph = block_phases(p, (b * block) % p);
+        }
+        for qy in 0..reg.ny + ty - 1 {
+            // Stage g for the band's pupil rows (zero off the grid).
+            let mut any = false;
+            for py in 0..p {
+                let y = reg.r_off + pi * qy as isize + py as isize;
+                let dst = &mut band[py * row_len..(py + 1) * row_len];
+                if y < 0 || y >= n as isize || x_lo >= x_hi {
+                    dst.fill(0.0);
+                    continue;
+                }
+                any = true;
+                dst[..v0].fill(0.0);
+                dst[v1..].fill(0.0);
+                let at = y as usize * n;
+                let (ph, w) = (&phase[at + x_lo..at + x_hi], &weight[at + x_lo..at + x_hi]);
+                for ((g, a), b) in dst[v0..v1].iter_mut().zip(ph).zip(w) {
+                    *g = *a * *b;
+                }
+            }
+            for t in 0..ty {
+                let Some(iy) = qy.checked_sub(t).filter(|&iy| iy < reg.ny) else {
+                    continue;
+                };
+                let row = &mut sums[ADJ_STRIP * (iy % ty)..ADJ_STRIP * (iy % ty + 1)];
+                let sched = &reg.adj[reg.adj_at[t]..reg.adj_at[t + 1]];
+                if any || t == 0 {
+                    for (b, phase) in phases.iter().enumerate().take(blocks) {
+                        let dst = &mut row[b * block..(b + 1) * block];
+                        // The first band of an actuator row starts its sums.
+                        let mut acc: [[f32; LANES]; NV] = if t == 0 {
+                            [[0.0; LANES]; NV]
+                        } else {
+                            std::array::from_fn(|s| {
+                                dst[s * LANES..(s + 1) * LANES].try_into().expect("vector")
+                            })
+                        };
+                        if any {
+                            for e in sched {
+                                let (at, tap) = (b * block + e.shift as usize, e.tap as usize);
+                                tap_block::<NV, SHARED>(&mut acc, band, at, &reg.taps, tap, phase);
+                            }
+                        }
+                        dst.copy_from_slice(acc.as_flattened());
+                    }
+                }
+                if t == ty - 1 {
+                    // Last band of actuator row `iy`: sum each actuator's `p` columns.
+                    let slots = &reg.slots[iy * reg.nx + ixs..iy * reg.nx + ixs + nxs];
+                    for (j, &slot) in slots.iter().enumerate() {
+                        if slot != u32::MAX {
+                            out[slot as usize] = row[j * p..(j + 1) * p].iter().sum();
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+multiversioned! {
+    /// DM phase on the regular path: `out` (`n x n`, row-major) `=` (or `+=` when `accumulate`)
+    /// `sum_i coeffs[i] f_i`, in register blocks of `vectors` x `LANES` pixels. Each output pixel
+    /// is written once; its sum runs over the taps in a fixed order whatever the block size.
+    fn regular_phase(
+        vectors: usize,
+        n: usize,
+        reg: &Regular,
+        coeffs: &[f32],
+        out: &mut [f32],
+        accumulate: bool,
+    ) {
+        match (vectors, LANES.is_multiple_of(reg.p)) {
+            (8, true) => phase_blocks::<8, true>(n, reg, coeffs, out, accumulate),
+            (8, false) => phase_blocks::<8, false>(n, reg, coeffs, out, accumulate),
+            (4, true) => phase_blocks::<4, true>(n, reg, coeffs, out, accumulate),
+            (4, false) => phase_blocks::<4, false>(n, reg, coeffs, out, accumulate),
+            (_, true) => phase_blocks::<2, true>(n, reg, coeffs, out, accumulate),
+            (_, false) => phase_blocks::<2, false>(n, reg, coeffs, out, accumulate),
+        }
+    }
+}
+
+multiversioned! {
+    /// DM adjoint on the regular path (requires `reg.adj_strip > 0`): `out[i] = sum_pixels f_i *
+    /// weight * phase` (`phase`, `weight`: `n x n`; `out`: one value per actuator), in blocks of
+    /// `vectors` x `LANES` upsampled columns.
+    fn regular_adjoint(
+        vectors: usize,
+        n: usize,
+        reg: &Regular,
+        phase: &[f32],
+        weight: &[f32],
+        out: &mut [f32],
+    ) {
+        match (vectors, LANES.is_multiple_of(reg.p)) {
+            (8, true) => adjoint_blocks::<8, true>(n, reg, phase, weight, out),
+            (8, false) => adjoint_blocks::<8, false>(n, reg, phase, weight, out),
+            (4, true) => adjoint_blocks::<4, true>(n, reg, phase, weight, out),
+            (4, false) => adjoint_blocks::<4, false>(n, reg, phase, weight, out),
+            (_, true) => adjoint_blocks::<2, true>(n, reg, phase, weight, out),
+            (_, false) => adjoint_blocks::<2, false>(n, reg, phase, weight, out),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -447,5 +1114,227 @@ mod tests {
         let dm = DeformableMirror::new(&SimConfig::default()).unwrap();
         let mut out = vec![0f32; 256 * 256];
         assert!(dm.phase_into(&[0.0; 3], &mut out).is_err());
+    }
+
+    /// Deterministic pseudo-random values in `[-1, 1)` (xorshift64*).
+    fn noise(len: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..len)
+            .map(|_| {
+                s ^= s >> 12;
+                s ^= s << 25;
+                s ^= s >> 27;
+                let r = s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40;
+                r as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    fn cfg(pupil_pixels: usize, actuators_across: usize) -> SimConfig {
+        SimConfig {
+            pupil_pixels,
+            actuators_across,
+            output_pixels: (pupil_pixels / 4).max(4),
+            filter_halfwidth_lod: 16.0,
+            ..SimConfig::default()
+        }
+    }
+
+    /// (relative RMS, max abs relative to max |b|) difference of `a` from the reference `b`.
+    fn diff(a: &[f32], b: &[f32]) -> (f64, f64) {
+        let (mut e2, mut r2, mut emax, mut peak) = (0f64, 0f64, 0f64, 0f64);
+        for (&x, &y) in a.iter().zip(b) {
+            let e = (x as f64 - y as f64).abs();
+            e2 += e * e;
+            r2 += y as f64 * y as f64;
+            emax = emax.max(e);
+            peak = peak.max((y as f64).abs());
+        }
+        ((e2 / r2.max(1e-300)).sqrt(), emax / peak.max(1e-300))
+    }
+
+    /// Pupil sizes / actuator counts: paper (P = 8), quick (P = 8), P = 16, P = 8 with a partial
+    /// last strip (n = 200), P = 12 with a partial block (n = 120), P = 7, and irregular pitches
+    /// that use the general path.
+    const LAYOUTS: [(usize, usize); 8] = [
+        (256, 32),
+        (128, 16),
+        (256, 16),
+        (200, 25),
+        (120, 10),
+        (112, 16),
+        (100, 12),
+        (90, 8),
+    ];
+
+    #[test]
+    fn regular_path_applies_exactly_to_regular_layouts() {
+        for (n, na) in [
+            (256, 32),
+            (128, 16),
+            (256, 16),
+            (120, 10),
+            (112, 16),
+            (64, 8),
+        ] {
+            let dm = DeformableMirror::new(&cfg(n, na)).unwrap();
+            let reg = dm.regular.as_ref().expect("regular layout");
+            assert!(reg.adj_strip > 0, "{n} px, {na} across: adjoint");
+        }
+        for (n, na) in [(100, 12), (90, 8)] {
+            let dm = DeformableMirror::new(&cfg(n, na)).unwrap();
+            assert!(dm.kernels.len() > 1 && dm.regular.is_none(), "{n} px, {na}");
+        }
+    }
+
+    #[test]
+    fn regular_phase_matches_general() {
+        for (k, &(n, na)) in LAYOUTS.iter().enumerate() {
+            let dm = DeformableMirror::new(&cfg(n, na)).unwrap();
+            let mut c = noise(dm.num_actuators(), k as u64);
+            c[3] = 0.0;
+            let mut reference = vec![0f32; n * n];
+            dm.apply(Path::General, &c, &mut reference, false);
+            let mut first: Option<Vec<f32>> = None;
+            for isa in Isa::available() {
+                // Stale values in `out` must be overwritten.
+                let mut out = noise(n * n, 99);
+                dm.apply(Path::Regular(isa), &c, &mut out, false);
+                let (rel, max) = diff(&out, &reference);
+                assert!(
+                    rel <= 1e-6 && max <= 1e-6,
+                    "{n}/{na} {isa:?}: {rel:e} {max:e}"
+                );
+                match &first {
+                    Some(f) => assert!(
+                        f.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{n}/{na}: {isa:?} not bit-identical to the portable variant"
+                    ),
+                    None => first = Some(out),
+                }
+            }
+            // Accumulating form: `out += phi`.
+            let base = noise(n * n, 7);
+            let mut out = base.clone();
+            dm.add_phase(&c, &mut out);
+            let expect: Vec<f32> = base.iter().zip(&reference).map(|(a, b)| a + b).collect();
+            let (rel, _) = diff(&out, &expect);
+            assert!(rel < 1e-6, "{n}/{na} add_phase: {rel:e}");
+        }
+    }
+
+    #[test]
+    fn regular_adjoint_matches_general() {
+        for (k, &(n, na)) in LAYOUTS.iter().enumerate() {
+            let dm = DeformableMirror::new(&cfg(n, na)).unwrap();
+            let ph = noise(n * n, 10 + k as u64);
+            let w: Vec<f32> = noise(n * n, 20 + k as u64)
+                .iter()
+                .map(|v| v.abs())
+                .collect();
+            let mut reference = vec![0f32; dm.num_actuators()];
+            dm.apply_adjoint(Path::General, &ph, &w, &mut reference);
+            let mut first: Option<Vec<f32>> = None;
+            for isa in Isa::available() {
+                let mut out = vec![f32::NAN; dm.num_actuators()];
+                dm.apply_adjoint(Path::Regular(isa), &ph, &w, &mut out);
+                let (rel, max) = diff(&out, &reference);
+                assert!(
+                    rel <= 1e-6 && max <= 1e-6,
+                    "{n}/{na} {isa:?}: {rel:e} {max:e}"
+                );
+                match &first {
+                    Some(f) => assert!(
+                        f.iter().zip(&out).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{n}/{na}: {isa:?} not bit-identical to the portable variant"
+                    ),
+                    None => first = Some(out),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn adjoint_is_the_transpose_on_every_layout() {
+        for (k, &(n, na)) in LAYOUTS.iter().enumerate() {
+            let dm = DeformableMirror::new(&cfg(n, na)).unwrap();
+            let c = noise(dm.num_actuators(), 30 + k as u64);
+            let ph = noise(n * n, 40 + k as u64);
+            let w: Vec<f32> = noise(n * n, 50 + k as u64)
+                .iter()
+                .map(|v| v.abs())
+                .collect();
+            let mut fc = vec![0f32; n * n];
+            dm.phase_into(&c, &mut fc).unwrap();
+            let lhs: f64 = (0..n * n)
+                .map(|i| fc[i] as f64 * w[i] as f64 * ph[i] as f64)
+                .sum();
+            let mut ft = vec![0f32; dm.num_actuators()];
+            dm.adjoint_into(&ph, &w, &mut ft).unwrap();
+            let rhs: f64 = c.iter().zip(&ft).map(|(a, b)| *a as f64 * *b as f64).sum();
+            // Scale: the same sum with absolute values (no cancellation).
+            let scale: f64 = c
+                .iter()
+                .zip(&ft)
+                .map(|(a, b)| (*a as f64 * *b as f64).abs())
+                .sum();
+            assert!(
+                (lhs - rhs).abs() <= 1e-6 * scale,
+                "{n}/{na}: {lhs} vs {rhs} (scale {scale})"
+            );
+        }
+    }
+
+    #[test]
+    fn sparse_coefficients_use_the_general_path() {
+        let dm = DeformableMirror::new(&SimConfig::default()).unwrap();
+        let mut c = vec![0f32; dm.num_actuators()];
+        assert_eq!(dm.path_for(&c), Path::General);
+        c[5] = 1.0;
+        assert_eq!(dm.path_for(&c), Path::General);
+        c.iter_mut().for_each(|v| *v = 0.5);
+        assert_eq!(dm.path_for(&c), Path::Regular(Isa::best()));
+    }
+
+    /// Timings at paper size (`cargo test -p nlwfs-core --release dm_timing -- --ignored
+    /// --nocapture`): median and best over short batches, general path vs each regular variant.
+    #[test]
+    #[ignore]
+    fn dm_timing_paper() {
+        use std::time::Instant;
+        let dm = DeformableMirror::new(&SimConfig::default()).unwrap();
+        let n = dm.grid().n;
+        let c = noise(dm.num_actuators(), 1);
+        let ph = noise(n * n, 2);
+        let w = vec![1f32; n * n];
+        let mut out = vec![0f32; n * n];
+        let mut proj = vec![0f32; dm.num_actuators()];
+        let median = |f: &mut dyn FnMut()| {
+            let mut t: Vec<f64> = (0..200)
+                .map(|_| {
+                    let t0 = Instant::now();
+                    for _ in 0..5 {
+                        f();
+                    }
+                    t0.elapsed().as_secs_f64() / 5.0 * 1e6
+                })
+                .collect();
+            t.sort_by(f64::total_cmp);
+            (t[t.len() / 2], t[0])
+        };
+        let mut paths = vec![Path::General];
+        paths.extend(Isa::available().into_iter().map(Path::Regular));
+        // Optional filter, e.g. `DM_TIMING=Avx512` (matched against the printed path names).
+        let only = std::env::var("DM_TIMING").unwrap_or_default();
+        for path in paths
+            .into_iter()
+            .filter(|p| format!("{p:?}").contains(&only))
+        {
+            let (fm, fb) = median(&mut || dm.apply(path, &c, &mut out, false));
+            let (am, ab) = median(&mut || dm.apply_adjoint(path, &ph, &w, &mut proj));
+            println!(
+                "{path:?}: phase {fm:.1} us (best {fb:.1}), adjoint {am:.1} us (best {ab:.1}), median"
+            );
+        }
     }
 }
