@@ -113,6 +113,35 @@ dispatched! {
     }
 }
 
+/// Lanes of the partial sums in [`cis_sum`] (fixed, so the result does not depend on the ISA).
+const SUM_LANES: usize = 16;
+
+dispatched! {
+    /// `out = [sum_k amp[k] cos(phase[idx[k]]), sum_k amp[k] sin(phase[idx[k]])]`: partial
+    /// sums in f32 over [`SUM_LANES`] lanes and blocks of 256 values, added in f64.
+    pub fn cis_sum(phase: &[f32], idx: &[u32], amp: &[f32], out: &mut [f64]) {
+        let (mut re, mut im) = (0f64, 0f64);
+        let mut ph = [0f32; 256];
+        for (ib, ab) in idx.chunks(256).zip(amp.chunks(256)) {
+            for (p, &k) in ph.iter_mut().zip(ib) {
+                *p = phase[k as usize];
+            }
+            let (mut r, mut i) = ([0f32; SUM_LANES], [0f32; SUM_LANES]);
+            for (pc, ac) in ph[..ib.len()].chunks(SUM_LANES).zip(ab.chunks(SUM_LANES)) {
+                for l in 0..pc.len().min(ac.len()) {
+                    let (s, c) = sincos(pc[l]);
+                    r[l] += ac[l] * c;
+                    i[l] += ac[l] * s;
+                }
+            }
+            re += r.iter().map(|&v| v as f64).sum::<f64>();
+            im += i.iter().map(|&v| v as f64).sum::<f64>();
+        }
+        out[0] = re;
+        out[1] = im;
+    }
+}
+
 dispatched! {
     /// `out[i] = |x[i]|^2 * scale`.
     pub fn abs2_scaled(x: &[Complex32], scale: f32, out: &mut [f32]) {

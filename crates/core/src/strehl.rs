@@ -37,18 +37,9 @@ impl PupilMetrics {
 
     /// On-axis Strehl ratio of the residual phase `phase` (rad, `n * n`).
     pub fn strehl(&self, phase: &[f32]) -> f64 {
-        let (mut re, mut im) = (0f64, 0f64);
-        // Accumulate in blocks of f32 for speed, in f64 across blocks for accuracy.
-        for (ib, ab) in self.idx.chunks(256).zip(self.amp.chunks(256)) {
-            let (mut r, mut i) = (0f32, 0f32);
-            for (&k, &a) in ib.iter().zip(ab) {
-                let (s, c) = crate::kernels::sincos(phase[k as usize]);
-                r += a * c;
-                i += a * s;
-            }
-            re += r as f64;
-            im += i as f64;
-        }
+        let mut sum = [0f64; 2];
+        crate::kernels::cis_sum(phase, &self.idx, &self.amp, &mut sum);
+        let (re, im) = (sum[0], sum[1]);
         (re * re + im * im) / (self.sum_amp * self.sum_amp)
     }
 
@@ -76,6 +67,30 @@ mod tests {
         let m = Grid::new(n, 8.0).circular_mask(8.0);
         let a: Vec<f32> = m.iter().map(|&b| b as u8 as f32).collect();
         (PupilMetrics::new(&a), m)
+    }
+
+    #[test]
+    fn strehl_equals_a_direct_f64_sum() {
+        let (m, mask) = pupil(256);
+        let n = 256;
+        let phase: Vec<f32> = (0..n * n)
+            .map(|k| ((k * 7919 % 10007) as f32 / 10007.0 - 0.5) * 2.5 + (k % n) as f32 * 0.01)
+            .collect();
+        let (mut re, mut im, mut w) = (0f64, 0f64, 0f64);
+        for (k, &inside) in mask.iter().enumerate() {
+            if inside {
+                let p = phase[k] as f64;
+                re += p.cos();
+                im += p.sin();
+                w += 1.0;
+            }
+        }
+        let direct = (re * re + im * im) / (w * w);
+        let s = m.strehl(&phase);
+        assert!(
+            (s - direct).abs() < 1e-6 * direct.max(1e-3),
+            "{s} vs {direct}"
+        );
     }
 
     #[test]
