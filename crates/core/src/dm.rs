@@ -467,7 +467,7 @@ fn has_avx2() -> bool {
 fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        kernels::has_avx2_fma() && std::arch::is_x86_feature_detected!("avx512f")
+        kernels::has_avx512()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
