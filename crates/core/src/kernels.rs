@@ -50,6 +50,16 @@ macro_rules! dispatched {
 }
 pub(crate) use dispatched;
 
+/// `x.round_ties_even()` for |x| <= 2^22, as two additions: `(x + 1.5 * 2^23) - 1.5 * 2^23`
+/// rounds to an integer in round-to-nearest-even (the sum lies in [2^23, 2^24), where the ulp
+/// is 1). Equal to `round_ties_even` there, NaN stays NaN; unlike it, it needs no SSE4.1
+/// `roundss` (baseline x86-64 code calls libm's `rintf` instead, a function call per value).
+#[inline(always)]
+pub(crate) fn rne_small(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    (x + MAGIC) - MAGIC
+}
+
 const FRAC_2_PI: f32 = std::f32::consts::FRAC_2_PI;
 // pi/2 split in three parts for Cody-Waite range reduction (cephes).
 const DP1: f32 = 1.570_312_5;
@@ -177,6 +187,34 @@ mod tests {
                 assert!(all_finite(&x));
             }
         }
+    }
+
+    #[test]
+    fn rne_small_equals_round_ties_even() {
+        // Every quarter from -600 to 600 (ties included), a sweep of random-looking values
+        // across the whole range, the range ends and the signed zeros.
+        let mut xs: Vec<f32> = (-2400..=2400).map(|i| i as f32 * 0.25).collect();
+        let mut u = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..100_000 {
+            u = u.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            let e = (u >> 59) as i32 - 8; // 2^-8 .. 2^23
+            let m = (u >> 11) as f32 / (1u64 << 53) as f32;
+            xs.push((m * 2f32.powi(e)).min(4_194_304.0) * if u & 1 == 0 { 1.0 } else { -1.0 });
+        }
+        xs.extend([
+            4_194_304.0,
+            -4_194_304.0,
+            4_194_303.5,
+            -4_194_303.5,
+            0.0,
+            -0.0,
+        ]);
+        for &x in &xs {
+            assert_eq!(rne_small(x), x.round_ties_even(), "x = {x}");
+        }
+        assert_eq!(rne_small(2.5), 2.0);
+        assert_eq!(rne_small(-3.5), -4.0);
+        assert!(rne_small(f32::NAN).is_nan());
     }
 
     #[test]

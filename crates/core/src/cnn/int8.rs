@@ -39,6 +39,7 @@ use serde_json::Value;
 
 use super::{feature_size, CnnModel, CHANNELS, HEAD_CHANNELS, IN_CHANNELS};
 use crate::error::{Error, Result};
+use crate::kernels::rne_small;
 
 /// Names of the `int8_calibration` points, in forward order.
 pub const CALIBRATION_POINTS: [&str; 8] = [
@@ -579,7 +580,7 @@ impl CnnInt8Forward {
         let np = n + 2;
         let s = self.in_scale;
         let (cx, cy) = input.split_at(n * n);
-        let q = |v: f32| ((v / s).clamp(-127.0, 127.0).round_ties_even() as i32 + 128) as u8;
+        let q = |v: f32| (rne_small((v / s).clamp(-127.0, 127.0)) as i32 + 128) as u8;
         for y in 0..n {
             let dst = &mut self.x0
                 [((y + 1) * np + 1) * IN_CHANNELS..((y + 1) * np + 1 + n) * IN_CHANNELS];
@@ -727,7 +728,7 @@ impl CnnInt8Forward {
 /// The requantisation shared by every kernel: `round_half_even(clamp(f32(acc) * m, 0, 255))`.
 #[inline(always)]
 pub(super) fn requant(acc: i32, m: f32) -> u8 {
-    (acc as f32 * m).clamp(0.0, 255.0).round_ties_even() as u8
+    rne_small((acc as f32 * m).clamp(0.0, 255.0)) as u8
 }
 
 /// conv6 (1x1, 32 -> 4) + ReLU from the padded `[h + 2][h + 2][32]` bytes into `feat`
