@@ -28,7 +28,7 @@ iterations to close, and its Strehl is only a sanity check once closed):
 * Strehl: ``|sum E|^2 / |sum A|^2`` of the residual field ``E = A exp(i phi)`` (numpy).
 
 nlwfs loop: ``nlwfs.closed_loop(cfg, mvm, runs=1, seed=0, progress=False)`` with the MVM saved
-and reloaded at ``precision="fp32"`` and ``"int16"``; ms per iteration is the slope of the wall
+and reloaded at ``precision="fp32"``, ``"int16"`` and ``"int16-factored"``; ms per iteration is the slope of the wall
 time between two iteration counts (``--iterations`` and a third of it), so the fixed cost of a
 call (atmosphere creation, workspaces) is not counted.
 
@@ -371,7 +371,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "mvm.safetensors")
         mvm.save(path)
-        for prec in ("fp32", "int16"):
+        for prec in ("fp32", "int16", "int16-factored"):
             m = nlwfs.Mvm.load(path, precision=prec, threads=1)
             log(
                 f"nlwfs loop, {prec}: {args.repeats} x ({args.iterations // 3}, "

@@ -102,6 +102,31 @@ def test_int16_within_budget(tmp_path, sim, mvm):
         nlwfs.Mvm.load(p, precision="int4")
 
 
+def test_int16_factored_within_budget_and_same_loop(tmp_path, cfg, sim, mvm):
+    p = tmp_path / "mvm.safetensors"
+    mvm.save(p)
+    f = nlwfs.Mvm.load(p, precision="int16-factored")
+    assert f.precision == "int16-factored" and f.threads == 1
+    rng = np.random.default_rng(6)
+    s = sim.to_vector(
+        sim.measure_batch(rng.normal(0, 0.3, (16, sim.num_actuators)), photons=1e6, seed=2)
+    )
+    a, b = mvm.reconstruct_batch(s), f.reconstruct_batch(s)
+    e = np.linalg.norm(a - b) / np.linalg.norm(a)
+    assert 0 < e <= 1e-3
+    # The factored form is G^-1 A^T s: check against that, independently of R.
+    ia = mvm.interaction_matrix
+    g = ia.T @ ia + mvm.alpha * np.eye(ia.shape[1])
+    direct = np.linalg.solve(g, ia.T @ s.T.astype(np.float64)).T
+    assert np.linalg.norm(b - direct) / np.linalg.norm(direct) <= 1e-3
+    with pytest.raises(ValueError, match="one thread"):
+        nlwfs.Mvm.load(p, precision="int16-factored", threads=2)
+    c = cfg.replace(iterations=80, r0_m=0.15, wind_ms=5.0)
+    s32 = nlwfs.closed_loop(c, mvm, runs=2, seed=4, progress=False).strehl
+    sf = nlwfs.closed_loop(c, f, runs=2, seed=4, progress=False).strehl
+    assert np.abs(s32[:, -40:].mean(1) - sf[:, -40:].mean(1)).max() < 0.005
+
+
 def test_bad_input(sim, mvm):
     with pytest.raises(ValueError):
         mvm.reconstruct(np.zeros(7))

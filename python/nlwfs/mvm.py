@@ -99,8 +99,11 @@ class Mvm:
     ) -> Mvm:
         """Load a saved MVM. With ``config``, a file calibrated for another system is refused
         (``ValueError`` naming the differing fields). ``precision``: 'fp32', 'int16' (within
-        ~1e-4 of fp32) or 'int8' (fastest, ~5 % error); ``threads``: 1 or 2 (a persistent worker
-        thread computes half the rows)."""
+        ~1e-4 of fp32), 'int16-factored' (``G^-1 (A^T s)`` with ``G = A^T A + alpha I``: the
+        sparse part of ``A`` in int16 and ``G^-1`` in fp32, 7 MB instead of 11 MB streamed per
+        frame at paper size, within ~5e-4 of fp32; one thread; the fastest accurate choice for
+        closed-loop runs) or 'int8' (~5 % error); ``threads``: 1 or 2 (a persistent worker
+        thread computes half the rows; dense precisions only)."""
         p = os.fspath(path)
         if not os.path.exists(p):
             raise FileNotFoundError(f"no MVM file at {p}")
@@ -149,6 +152,11 @@ class Mvm:
     @property
     def precision(self) -> str:
         return self._m.precision
+
+    @property
+    def threads(self) -> int:
+        """Threads of :meth:`reconstruct` (closed-loop runs use one each)."""
+        return int(self._m.threads)
 
     @property
     def config_hash(self) -> str:

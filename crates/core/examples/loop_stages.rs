@@ -1,7 +1,11 @@
 //! Median time of each stage of one paper-size closed-loop iteration on one core:
-//! `cargo run --release -p nlwfs-core --example loop_stages [iterations]`.
+//! `cargo run --release -p nlwfs-core --example loop_stages [iterations] [dense|factored]`
+//! (the MVM: dense int16 `R`, default, or the factored `G^-1 (A^T s)`).
 use nlwfs_core::atmosphere::Atmosphere;
-use nlwfs_core::mvm::{simulator_interaction_matrix, FastMvmOptions, Mvm, Precision};
+use nlwfs_core::mvm::{
+    simulator_interaction_matrix, y_column_major_order, FactoredOptions, FastMvmOptions, Mvm,
+    Precision,
+};
 use nlwfs_core::noise::stream_rng;
 use nlwfs_core::strehl::PupilMetrics;
 use nlwfs_core::{SimConfig, Simulator};
@@ -17,6 +21,7 @@ fn main() {
         .nth(1)
         .map(|s| s.parse().unwrap())
         .unwrap_or(500);
+    let factored = std::env::args().nth(2).as_deref() == Some("factored");
     let cfg = SimConfig {
         r0_m: 0.1,
         wind_ms: 10.0,
@@ -30,6 +35,10 @@ fn main() {
             precision: Precision::I16,
             ..FastMvmOptions::default()
         })
+        .unwrap();
+    let order = y_column_major_order(sim.valid_mask(), sim.output_pixels()).unwrap();
+    let fact = mvm
+        .factored(Some(&order), FactoredOptions::default())
         .unwrap();
     let n = sim.pupil_pixels();
     let amp: Vec<f32> = sim.pupil_mask().iter().map(|&b| b as u8 as f32).collect();
@@ -50,7 +59,11 @@ fn main() {
         "sensor, noiseless",
         "sensor with noise",
         "map to vector",
-        "mvm int16",
+        if factored {
+            "mvm int16-factored"
+        } else {
+            "mvm int16"
+        },
         "integrator",
         "atmosphere step",
     ];
@@ -76,7 +89,11 @@ fn main() {
         stamps[6] = Instant::now();
         sim.map_to_vector(&map, &mut vector).unwrap();
         stamps[7] = Instant::now();
-        fast.apply(&vector, &mut c_hat).unwrap();
+        if factored {
+            fact.apply(&vector, &mut c_hat).unwrap();
+        } else {
+            fast.apply(&vector, &mut c_hat).unwrap();
+        }
         stamps[8] = Instant::now();
         for (ci, &h) in c.iter_mut().zip(&c_hat) {
             *ci = (0.997 * *ci + 0.3 * h).clamp(-100.0, 100.0);
@@ -94,10 +111,10 @@ fn main() {
         if !name.ends_with("noiseless") {
             total += m;
         }
-        println!("{name:>18}: {m:8.1} us");
+        println!("{name:>20}: {m:8.1} us");
     }
     println!(
-        "{:>18}: {total:8.1} us (sum of medians; one iteration runs the sensor once, with noise)",
+        "{:>20}: {total:8.1} us (sum of medians; one iteration runs the sensor once, with noise)",
         "total"
     );
 }

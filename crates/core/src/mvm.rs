@@ -39,11 +39,13 @@
 //! error is negligible) is kept as the fastest, approximate option.
 
 mod calibrate;
+mod factored;
 mod kernels;
 
 pub use calibrate::{
     calibrate, simulator_interaction_matrix, validation_coefficients, CalibrationOptions,
 };
+pub use factored::{y_column_major_order, FactoredMvm, FactoredOptions};
 pub use kernels::{BlockClaims, FastMvm, FastMvmOptions, Isa, Precision};
 
 use crate::config::SimConfig;
@@ -290,8 +292,8 @@ impl<'a> Tikhonov<'a> {
         self.v.as_ref()
     }
 
-    /// `R(alpha)^T = A (A^T A + alpha I)^-1` (`n_meas x n_act`; column `i` is row `i` of `R`).
-    pub fn reconstructor_transposed(&self, alpha: f64) -> Result<Mat<f64>> {
+    /// `(A^T A + alpha I)^-1 = V diag(1 / (lambda + alpha)) V^T` (`n_act x n_act`).
+    pub fn inverse_gram(&self, alpha: f64) -> Result<Mat<f64>> {
         check_alpha(alpha)?;
         let n = self.v.nrows();
         let vs = Mat::from_fn(n, n, |i, k| self.v[(i, k)] / (self.lambda[k] + alpha));
@@ -304,6 +306,13 @@ impl<'a> Tikhonov<'a> {
             1.0,
             par(),
         );
+        Ok(p)
+    }
+
+    /// `R(alpha)^T = A (A^T A + alpha I)^-1` (`n_meas x n_act`; column `i` is row `i` of `R`).
+    pub fn reconstructor_transposed(&self, alpha: f64) -> Result<Mat<f64>> {
+        let p = self.inverse_gram(alpha)?;
+        let n = p.nrows();
         let mut rt = Mat::<f64>::zeros(self.a.nrows(), n);
         matmul(rt.as_mut(), Accum::Replace, self.a, p.as_ref(), 1.0, par());
         Ok(rt)
@@ -476,6 +485,19 @@ impl Mvm {
     pub fn fast(&self, opts: FastMvmOptions) -> Result<FastMvm> {
         let r = self.r_row_major();
         FastMvm::new(&r, self.n_act(), self.n_meas(), opts)
+    }
+
+    /// The factored real-time applier of `R(alpha) = G^-1 A^T` (see [`FactoredMvm`]), for
+    /// the measurement order `order` (e.g. [`y_column_major_order`]; `None`: as stored).
+    /// Computes `G^-1` from one eigendecomposition of `A^T A` (about a second at paper size).
+    pub fn factored(&self, order: Option<&[u32]>, opts: FactoredOptions) -> Result<FactoredMvm> {
+        let ginv = Tikhonov::new(self.a.as_ref())?.inverse_gram(self.alpha)?;
+        let n = self.n_act();
+        let g: Vec<f32> = (0..n * n).map(|i| ginv[(i / n, i % n)] as f32).collect();
+        let a: Vec<f32> = (0..n)
+            .flat_map(|j| self.a.col(j).iter().map(|&v| v as f32))
+            .collect();
+        FactoredMvm::new(&a, self.n_meas(), n, &g, order, opts)
     }
 
     /// Number of actuators (coefficients).

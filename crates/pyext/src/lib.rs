@@ -7,7 +7,9 @@
 use nlwfs_core::closed_loop::{
     LoopInput, LoopRunner, LoopTrace, OracleReconstructor, Reconstructor,
 };
-use nlwfs_core::mvm::{CalibrationOptions, FastMvm, FastMvmOptions, Precision};
+use nlwfs_core::mvm::{
+    CalibrationOptions, FactoredMvm, FactoredOptions, FastMvm, FastMvmOptions, Precision,
+};
 use nlwfs_core::noise::stream_rng;
 use nlwfs_core::reconstructor::{
     CnnPrecision, MvmWeights, RealtimeReconstructor, ReconstructorSpec,
@@ -271,14 +273,111 @@ impl Simulator {
     }
 }
 
-fn precision(name: &str) -> PyResult<Precision> {
+/// The real-time applier of an `Mvm`: a dense `R` at some precision, or the factored form.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum ApplyKind {
+    Dense(Precision),
+    /// `G^-1 (A^T s)`, int16 sparse `A`, fp32 `G^-1`, one thread.
+    Factored,
+}
+
+fn precision(name: &str) -> PyResult<ApplyKind> {
     match name {
-        "fp32" | "f32" => Ok(Precision::F32),
-        "int16" | "i16" => Ok(Precision::I16),
-        "int8" | "i8" => Ok(Precision::I8),
+        "fp32" | "f32" => Ok(ApplyKind::Dense(Precision::F32)),
+        "int16" | "i16" => Ok(ApplyKind::Dense(Precision::I16)),
+        "int8" | "i8" => Ok(ApplyKind::Dense(Precision::I8)),
+        "int16-factored" => Ok(ApplyKind::Factored),
         other => Err(PyValueError::new_err(format!(
-            "precision must be 'fp32', 'int16' or 'int8', got {other:?}"
+            "precision must be 'fp32', 'int16', 'int16-factored' or 'int8', got {other:?}"
         ))),
+    }
+}
+
+enum Applier {
+    Dense(FastMvm),
+    Factored(FactoredMvm),
+}
+
+impl Applier {
+    fn build(
+        mvm: &nlwfs_core::mvm::Mvm,
+        kind: ApplyKind,
+        threads: usize,
+    ) -> nlwfs_core::Result<Self> {
+        match kind {
+            ApplyKind::Dense(precision) => Ok(Applier::Dense(mvm.fast(FastMvmOptions {
+                precision,
+                threads,
+                ..FastMvmOptions::default()
+            })?)),
+            ApplyKind::Factored => {
+                if threads != 1 {
+                    return Err(Error::value(
+                        "threads",
+                        format!("precision 'int16-factored' runs on one thread, got {threads}"),
+                    ));
+                }
+                // The y map in column-major order (fewer chunks), if the geometry is known.
+                let order = match mvm.config() {
+                    Some(cfg) => {
+                        let sim = nlwfs_core::Simulator::new(&cfg?)?;
+                        Some(nlwfs_core::mvm::y_column_major_order(
+                            sim.valid_mask(),
+                            sim.output_pixels(),
+                        )?)
+                    }
+                    None => None,
+                };
+                let f = mvm.factored(order.as_deref(), FactoredOptions::default())?;
+                Ok(Applier::Factored(f))
+            }
+        }
+    }
+
+    /// An independent applier (one per closed-loop run), one thread.
+    fn for_loop(&self, mvm: &nlwfs_core::mvm::Mvm) -> nlwfs_core::Result<Self> {
+        match self {
+            Applier::Dense(f) => Ok(Applier::Dense(mvm.fast(FastMvmOptions {
+                precision: f.precision(),
+                threads: 1,
+                ..FastMvmOptions::default()
+            })?)),
+            Applier::Factored(f) => Ok(Applier::Factored(f.try_clone()?)),
+        }
+    }
+
+    fn apply(&self, s: &[f32], out: &mut [f32]) -> nlwfs_core::Result<()> {
+        match self {
+            Applier::Dense(f) => f.apply(s, out),
+            Applier::Factored(f) => f.apply(s, out),
+        }
+    }
+
+    fn name(&self) -> &'static str {
+        match self {
+            Applier::Dense(f) => match f.precision() {
+                Precision::F32 => "fp32",
+                Precision::I16 => "int16",
+                Precision::I8 => "int8",
+            },
+            Applier::Factored(_) => "int16-factored",
+        }
+    }
+
+    fn threads(&self) -> usize {
+        match self {
+            Applier::Dense(f) => f.threads(),
+            Applier::Factored(_) => 1,
+        }
+    }
+
+    /// The dense precision the real-time `Reconstructor` uses for this MVM (it has no factored
+    /// path yet: int16 for the factored form).
+    fn dense_precision(&self) -> Precision {
+        match self {
+            Applier::Dense(f) => f.precision(),
+            Applier::Factored(_) => Precision::I16,
+        }
     }
 }
 
@@ -286,18 +385,12 @@ fn precision(name: &str) -> PyResult<Precision> {
 #[pyclass(frozen, module = "nlwfs._native")]
 struct Mvm {
     mvm: nlwfs_core::mvm::Mvm,
-    fast: FastMvm,
+    fast: Applier,
 }
 
 impl Mvm {
-    fn wrap(mvm: nlwfs_core::mvm::Mvm, prec: Precision, threads: usize) -> PyResult<Self> {
-        let fast = mvm
-            .fast(FastMvmOptions {
-                precision: prec,
-                threads,
-                ..FastMvmOptions::default()
-            })
-            .map_err(to_py)?;
+    fn wrap(mvm: nlwfs_core::mvm::Mvm, kind: ApplyKind, threads: usize) -> PyResult<Self> {
+        let fast = Applier::build(&mvm, kind, threads).map_err(to_py)?;
         Ok(Mvm { mvm, fast })
     }
 }
@@ -329,7 +422,7 @@ impl Mvm {
         let mvm = py
             .detach(|| nlwfs_core::mvm::calibrate(&sim.sim, &opts))
             .map_err(to_py)?;
-        Self::wrap(mvm, Precision::F32, 1)
+        Self::wrap(mvm, ApplyKind::Dense(Precision::F32), 1)
     }
 
     /// Build from an interaction matrix `(n_meas, n_act)` and a given alpha.
@@ -355,7 +448,7 @@ impl Mvm {
             .detach(|| nlwfs_core::mvm::Mvm::with_alpha(m, alpha))
             .map_err(to_py)?
             .with_config(&cfg);
-        Self::wrap(mvm, Precision::F32, 1)
+        Self::wrap(mvm, ApplyKind::Dense(Precision::F32), 1)
     }
 
     /// Load a saved MVM; refuses a file made for another config when `config_json` is given.
@@ -373,10 +466,12 @@ impl Mvm {
             .transpose()
             .map_err(to_py)?;
         let prec = self::precision(precision)?;
-        let mvm = py
-            .detach(|| nlwfs_core::mvm::Mvm::load(path, expected.as_ref()))
-            .map_err(to_py)?;
-        Self::wrap(mvm, prec, threads)
+        py.detach(|| -> nlwfs_core::Result<Self> {
+            let mvm = nlwfs_core::mvm::Mvm::load(path, expected.as_ref())?;
+            let fast = Applier::build(&mvm, prec, threads)?;
+            Ok(Mvm { mvm, fast })
+        })
+        .map_err(to_py)
     }
 
     fn save(&self, py: Python<'_>, path: &str) -> PyResult<()> {
@@ -401,11 +496,7 @@ impl Mvm {
     }
     #[getter]
     fn precision(&self) -> &'static str {
-        match self.fast.precision() {
-            Precision::F32 => "fp32",
-            Precision::I16 => "int16",
-            Precision::I8 => "int8",
-        }
+        self.fast.name()
     }
     #[getter]
     fn threads(&self) -> usize {
@@ -495,7 +586,7 @@ impl PyRealtime {
                 r: Arc::new(m.mvm.r_row_major()),
                 n_act: m.mvm.n_act(),
                 n_meas: m.mvm.n_meas(),
-                precision: m.fast.precision(),
+                precision: m.fast.dense_precision(),
             }
         });
         let (spec, metadata) = py
@@ -599,8 +690,8 @@ fn cnn_metadata(py: Python<'_>, path: std::path::PathBuf) -> PyResult<HashMap<St
         .map_err(to_py)
 }
 
-/// The MVM as a loop reconstructor (fp32, one thread per run).
-struct MvmLoop(FastMvm);
+/// The MVM as a loop reconstructor (its precision, one thread per run).
+struct MvmLoop(Applier);
 
 impl Reconstructor for MvmLoop {
     fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
@@ -691,14 +782,9 @@ fn closed_loop_runs<'py>(
                     ));
                 }
                 let runner = LoopRunner::new(&sim, &cfg, photons)?;
-                let prec = m.fast.precision();
                 runner.run_many(
                     || -> nlwfs_core::Result<Box<dyn Reconstructor>> {
-                        Ok(Box::new(MvmLoop(m.mvm.fast(FastMvmOptions {
-                            precision: prec,
-                            threads: 1,
-                            ..FastMvmOptions::default()
-                        })?)))
+                        Ok(Box::new(MvmLoop(m.fast.for_loop(&m.mvm)?)))
                     },
                     seed,
                     first_run,
