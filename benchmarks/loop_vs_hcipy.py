@@ -28,9 +28,9 @@ iterations to close, and its Strehl is only a sanity check once closed):
 * Strehl: ``|sum E|^2 / |sum A|^2`` of the residual field ``E = A exp(i phi)`` (numpy).
 
 nlwfs loop: ``nlwfs.closed_loop(cfg, mvm, runs=1, seed=0, progress=False)`` with the MVM saved
-and reloaded at ``precision="fp32"``, ``"int16"`` and ``"int16-factored"``; ms per iteration is the slope of the wall
-time between two iteration counts (``--iterations`` and a third of it), so the fixed cost of a
-call (atmosphere creation, workspaces) is not counted.
+and reloaded at ``precision="fp32"``, ``"int16"`` and ``"int16-factored"``; ms per iteration is
+the slope of the wall time between two iteration counts (``--iterations`` and a third of it),
+so the fixed cost of a call (atmosphere creation, workspaces) is not counted.
 
 Thread pools (OMP, MKL, OpenBLAS, numexpr, rayon) are set to 1 before numpy, nlwfs or hcipy are
 imported. The Strehl of each loop is reported over its last 100 iterations and over the
@@ -445,8 +445,9 @@ def main() -> None:
         f"(hcipy: median per-iteration wall time; nlwfs: slope of the best-of-{args.repeats} wall "
         f"time between {nl['fp32']['counts'][0]} and {nl['fp32']['counts'][1]} iterations, "
         f"fixed cost per call {nl['fp32']['fixed_cost_ms']:.0f} ms (fp32); wall / iterations at "
-        f"{nl['fp32']['counts'][1]}: fp32 {nl['fp32']['ms_per_iteration_plain']:.3f}, int16 "
-        f"{nl['int16']['ms_per_iteration_plain']:.3f} ms)"
+        f"{nl['fp32']['counts'][1]}: "
+        + ", ".join(f"{p} {v['ms_per_iteration_plain']:.3f}" for p, v in nl.items())
+        + " ms)"
     )
     print(
         f"(Strehl: mean over the last {hc['last']} iterations of hcipy's {hc['warmup']} + "
