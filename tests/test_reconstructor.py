@@ -121,6 +121,22 @@ def test_int8_and_two_threads(sim, files):
     assert 0 < rel < 0.1, rel
 
 
+def test_factored_mvm_in_the_reconstructor(sim, files):
+    mvm = files["mvm"]
+    fm = nlwfs.Mvm.load(files["dir"] / "mvm.safetensors", precision="int16-factored")
+    s = _frames(sim, k=6, seed=3)
+    fp = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=mvm).reconstruct_batch(s)
+    cnn_term = fp - mvm.reconstruct_batch(s)
+    # One thread: the factored MVM itself, plus the CNN.
+    one = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=fm).reconstruct_batch(s)
+    np.testing.assert_allclose(one, fm.reconstruct_batch(s) + cnn_term, rtol=0, atol=1e-5)
+    # Two threads: the dense int16 R (its worker overlaps the CNN); both within 1e-3 of fp32.
+    two = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=fm, threads=2).reconstruct_batch(s)
+    for got in (one, two):
+        assert np.linalg.norm(got - fp) / np.linalg.norm(fp) <= 1e-3
+    assert not np.array_equal(one, two)
+
+
 def test_raw_pupil_images_give_the_same_estimate(cfg, sim, files):
     rec = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=files["mvm"])
     c = np.random.default_rng(4).normal(0, 0.3, sim.num_actuators)

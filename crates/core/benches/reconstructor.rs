@@ -83,6 +83,7 @@ fn bench(c: &mut Criterion) {
                     n_act: m,
                     n_meas,
                     precision: mvm_prec,
+                    factored: None,
                 };
                 let cnn = with_cnn.then(|| model.clone());
                 let spec = match ReconstructorSpec::new(n, cnn, Some(w), prec, threads) {

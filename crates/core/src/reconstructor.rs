@@ -22,7 +22,7 @@ use crate::closed_loop::{LoopInput, Reconstructor};
 use crate::cnn::{CnnForward, CnnInt8Forward, CnnMode, CnnModel};
 use crate::error::{Error, Result};
 use crate::grid::Grid;
-use crate::mvm::{FastMvm, FastMvmOptions, Precision as MvmPrecision};
+use crate::mvm::{FactoredMvm, FastMvm, FastMvmOptions, Precision as MvmPrecision};
 use crate::simulator::{gather_valid, normalized_differences};
 
 /// What the reconstructor computes.
@@ -89,6 +89,11 @@ pub struct MvmWeights {
     pub n_meas: usize,
     /// Storage precision of `R` in the applier.
     pub precision: MvmPrecision,
+    /// The factored form of the same `R` ([`FactoredMvm`], from `Mvm::factored`): used instead
+    /// of the dense `R` by one-thread reconstructors (each builds its own clone of it), which
+    /// then stream about two thirds of the bytes per frame; two-thread ones keep the dense
+    /// `R` at `precision` (its worker overlaps the MVM with the CNN).
+    pub factored: Option<Arc<FactoredMvm>>,
 }
 
 /// Everything a reconstructor is made of; cheap to clone (weights are shared).
@@ -238,16 +243,19 @@ impl ReconstructorSpec {
     /// An independent reconstructor owning all its buffers (allocates; call once per thread).
     pub fn build(&self) -> Result<RealtimeReconstructor> {
         let mvm = match &self.mvm {
-            Some(w) => Some(FastMvm::new(
-                &w.r,
-                w.n_act,
-                w.n_meas,
-                FastMvmOptions {
-                    precision: w.precision,
-                    threads: self.threads,
-                    ..FastMvmOptions::default()
-                },
-            )?),
+            Some(w) => Some(match (&w.factored, self.threads) {
+                (Some(f), 1) => MvmEngine::Factored(f.try_clone()?),
+                _ => MvmEngine::Dense(FastMvm::new(
+                    &w.r,
+                    w.n_act,
+                    w.n_meas,
+                    FastMvmOptions {
+                        precision: w.precision,
+                        threads: self.threads,
+                        ..FastMvmOptions::default()
+                    },
+                )?),
+            }),
             None => None,
         };
         let cnn = match (&self.cnn, self.precision) {
@@ -264,6 +272,37 @@ impl ReconstructorSpec {
             vector: vec![0.0; 2 * self.valid_idx.len()],
             cnn_out: vec![0.0; self.num_modes],
         })
+    }
+}
+
+/// The MVM applier of a reconstructor.
+enum MvmEngine {
+    Dense(FastMvm),
+    Factored(FactoredMvm),
+}
+
+impl MvmEngine {
+    fn apply(&self, s: &[f32], out: &mut [f32]) -> Result<()> {
+        match self {
+            MvmEngine::Dense(f) => f.apply(s, out),
+            MvmEngine::Factored(f) => f.apply(s, out),
+        }
+    }
+
+    /// `apply`, with `work` overlapped by the dense applier's worker (2 threads), else first.
+    fn apply_overlapped<T>(
+        &self,
+        s: &[f32],
+        out: &mut [f32],
+        work: impl FnOnce() -> T,
+    ) -> Result<T> {
+        match self {
+            MvmEngine::Dense(f) => f.apply_overlapped(s, out, work),
+            MvmEngine::Factored(f) => {
+                let t = work();
+                f.apply(s, out).map(|()| t)
+            }
+        }
     }
 }
 
@@ -284,7 +323,7 @@ impl Engine {
 /// A ready-to-run reconstructor; [`RealtimeReconstructor::reconstruct`] allocates nothing.
 pub struct RealtimeReconstructor {
     spec: ReconstructorSpec,
-    mvm: Option<FastMvm>,
+    mvm: Option<MvmEngine>,
     cnn: Option<Engine>,
     /// `2 n n` normalised differences (from raw images).
     map: Vec<f32>,
@@ -450,6 +489,7 @@ mod tests {
             n_act: na,
             n_meas: nm,
             precision: MvmPrecision::F32,
+            factored: None,
         }
     }
 
@@ -639,6 +679,65 @@ mod tests {
         assert!(rec.reconstruct_images(&images, &mut out).is_err());
         images[3] = f32::INFINITY;
         assert!(rec.reconstruct_images(&images, &mut out).is_err());
+    }
+
+    #[test]
+    fn factored_mvm_is_used_on_one_thread() {
+        use crate::mvm::{simulator_interaction_matrix, FactoredOptions, Mvm};
+        let sim = Simulator::new(&small_config()).unwrap();
+        let (n, na, nm) = (
+            sim.output_pixels(),
+            sim.num_actuators(),
+            sim.num_measurements(),
+        );
+        let mvm = Mvm::with_alpha(simulator_interaction_matrix(&sim, 0.3).unwrap(), 0.1).unwrap();
+        let fact = Arc::new(mvm.factored(None, FactoredOptions::default()).unwrap());
+        let w = MvmWeights {
+            r: Arc::new(mvm.r_row_major()),
+            n_act: na,
+            n_meas: nm,
+            precision: MvmPrecision::F32,
+            factored: Some(fact.clone()),
+        };
+        let c: Vec<f32> = (0..na).map(|i| 0.05 * ((i * 7) % 5) as f32 - 0.1).collect();
+        let mut ws = sim.workspace();
+        let mut map = vec![0f32; sim.map_len()];
+        sim.measure_into(&c, None, None, &mut ws, &mut map).unwrap();
+        let mut v = vec![0f32; nm];
+        sim.map_to_vector(&map, &mut v).unwrap();
+        let (mut want_f, mut want_d) = (vec![0f32; na], vec![0f32; na]);
+        fact.apply(&v, &mut want_f).unwrap();
+        mvm.reconstruct(&v, &mut want_d).unwrap();
+        let cnn = model(n, na, CnnMode::CnnMvm, 3);
+        let mut cnn_out = vec![0f32; na];
+        CnnForward::new(&cnn).forward(&map, &mut cnn_out).unwrap();
+        for (threads, want) in [(1, &want_f), (2, &want_d)] {
+            let spec =
+                ReconstructorSpec::new(n, None, Some(w.clone()), CnnPrecision::Fp32, threads)
+                    .unwrap();
+            let mut out = vec![0f32; na];
+            spec.build().unwrap().reconstruct(&map, &mut out).unwrap();
+            assert_eq!(&out, want, "MVM, {threads} threads");
+            let spec = ReconstructorSpec::new(
+                n,
+                Some(cnn.clone()),
+                Some(w.clone()),
+                CnnPrecision::Fp32,
+                threads,
+            )
+            .unwrap();
+            spec.build().unwrap().reconstruct(&map, &mut out).unwrap();
+            let sum: Vec<f32> = want.iter().zip(&cnn_out).map(|(a, b)| a + b).collect();
+            assert_eq!(out, sum, "CNN+MVM, {threads} threads");
+        }
+        // The two forms agree to the factored form's tolerance.
+        let e: f32 = want_f
+            .iter()
+            .zip(&want_d)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum();
+        let nrm: f32 = want_d.iter().map(|b| b * b).sum();
+        assert!((e / nrm).sqrt() < 1e-3);
     }
 
     #[test]

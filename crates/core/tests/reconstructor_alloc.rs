@@ -38,6 +38,7 @@ fn reconstruct_does_not_allocate() {
                 n_act: m,
                 n_meas,
                 precision: Precision::F32,
+                factored: None,
             };
             let spec =
                 ReconstructorSpec::new(n, cnn, Some(w), CnnPrecision::Fp32, threads).unwrap();

@@ -371,8 +371,8 @@ impl Applier {
         }
     }
 
-    /// The dense precision the real-time `Reconstructor` uses for this MVM (it has no factored
-    /// path yet: int16 for the factored form).
+    /// The dense precision a two-thread `Reconstructor` uses for this MVM (int16 for the
+    /// factored form, which one-thread reconstructors use as it is).
     fn dense_precision(&self) -> Precision {
         match self {
             Applier::Dense(f) => f.precision(),
@@ -580,15 +580,23 @@ impl PyRealtime {
         threads: usize,
     ) -> PyResult<Self> {
         let precision = CnnPrecision::parse(precision).map_err(to_py)?;
-        let weights = mvm.map(|m| {
-            let m = m.get();
-            MvmWeights {
-                r: Arc::new(m.mvm.r_row_major()),
-                n_act: m.mvm.n_act(),
-                n_meas: m.mvm.n_meas(),
-                precision: m.fast.dense_precision(),
+        let weights = match mvm {
+            Some(m) => {
+                let m = m.get();
+                let factored = match &m.fast {
+                    Applier::Factored(f) => Some(Arc::new(f.try_clone().map_err(to_py)?)),
+                    Applier::Dense(_) => None,
+                };
+                Some(MvmWeights {
+                    r: Arc::new(m.mvm.r_row_major()),
+                    n_act: m.mvm.n_act(),
+                    n_meas: m.mvm.n_meas(),
+                    precision: m.fast.dense_precision(),
+                    factored,
+                })
             }
-        });
+            None => None,
+        };
         let (spec, metadata) = py
             .detach(|| -> nlwfs_core::Result<_> {
                 let model = match model_path {
