@@ -118,12 +118,13 @@ def closed_loop(
     for research). ``photons``: ``"config"`` uses ``config.photons``; ``None`` is noiseless.
 
     An MVM runs at the precision it was loaded with. For sweeps, ``Mvm.load(path,
-    precision="int16")`` gives the same Strehl: paired runs ``closed_loop(paper.replace(r0_m=r0,
-    wind_ms=10, iterations=600), Mvm.load(path, precision=p), runs=12, seed=5)``, mean of the
-    last 300 iterations, int16 minus fp32 +0.010 +- 0.012 points at r0 = 10 cm and +0.003 +-
-    0.002 at 20 cm; ``"int8"`` -2.35 +- 0.56 and -0.49 +- 0.13 (nlwfs 0.3.0, 2-core Sapphire
-    Rapids VM, 2026-12-13). ``benchmarks/loop_vs_hcipy.py`` times both precisions per
-    iteration (there int16 took 1.66-1.93 ms against 2.36-2.43 ms for fp32).
+    precision="int16-factored")`` (or ``"int16"``) gives the same Strehl: paired runs
+    (``benchmarks/loop_precision.py``: 12 runs, 600 iterations, last 300, v = 10 m/s) differ
+    from fp32 by +0.013 +- 0.010 (int16-factored) and +0.010 +- 0.006 (int16) percentage points
+    at r0 = 10 cm, -0.004 +- 0.002 and -0.001 +- 0.002 at 20 cm; ``"int8"`` by -1.18 +- 0.49
+    and -0.28 +- 0.07 (nlwfs 0.4.0, 2-core Sapphire Rapids VM, 2026-12-13).
+    ``benchmarks/loop_vs_hcipy.py`` times them per iteration on one core (there: fp32
+    2.25-2.44 ms, int16 1.81-2.17, int16-factored 1.24-1.57).
     """
     if not isinstance(config, Config):
         raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")

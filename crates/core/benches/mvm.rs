@@ -1,4 +1,6 @@
-//! Latency of the batch-1 MVM `c = R s` at paper scale (848 x 6456), random R.
+//! Latency of the batch-1 MVM `c = R s` at paper scale (848 x 6456), random R; and of the
+//! factored form `G^-1 (A^T s)` ([`FactoredMvm`](nlwfs_core::mvm::FactoredMvm)) with the paper
+//! simulator's own interaction matrix (its sparsity is what matters; calibrated at start-up).
 //!
 //! Run: `cargo bench -p nlwfs-core --bench mvm`
 //! Besides criterion's estimates, prints per-call p50 / p99 over 5000 timed calls per variant.
@@ -14,7 +16,11 @@
 
 mod imp {
     use criterion::{Criterion, Throughput};
-    use nlwfs_core::mvm::{BlockClaims, FastMvm, FastMvmOptions, Isa, Precision};
+    use nlwfs_core::mvm::{
+        simulator_interaction_matrix, y_column_major_order, BlockClaims, FactoredOptions, FastMvm,
+        FastMvmOptions, Isa, Mvm, Precision,
+    };
+    use nlwfs_core::{SimConfig, Simulator};
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use std::hint::black_box;
@@ -124,6 +130,28 @@ mod imp {
                 pct,
             ));
         }
+        // The factored form, on the paper simulator's interaction matrix (alpha 0.55).
+        let sim = Simulator::new(&SimConfig::default()).expect("simulator");
+        let a = simulator_interaction_matrix(&sim, 0.3).expect("interaction matrix");
+        let mvm = Mvm::with_alpha(a, 0.55).expect("mvm");
+        let order = y_column_major_order(sim.valid_mask(), sim.output_pixels()).expect("order");
+        let fact = mvm
+            .factored(Some(&order), FactoredOptions::default())
+            .expect("factored");
+        let name = format!(
+            "Factored_{:?}_1t ({:.1} % of A)",
+            fact.isa(),
+            100.0 * fact.stored_fraction()
+        );
+        let mut run = || {
+            fact.apply(black_box(&s), black_box(&mut out))
+                .expect("apply")
+        };
+        g.bench_function("Factored_1t", |b| b.iter(&mut run));
+        summary.push((
+            format!("{name} ({:.1} MB)", fact.weight_bytes() as f64 / 1e6),
+            percentiles(&mut run),
+        ));
         g.finish();
         println!("\nper-call latency over 5000 calls (us):");
         for (name, (p50, p99)) in summary {
