@@ -130,11 +130,10 @@ def test_factored_mvm_in_the_reconstructor(sim, files):
     # One thread: the factored MVM itself, plus the CNN.
     one = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=fm).reconstruct_batch(s)
     np.testing.assert_allclose(one, fm.reconstruct_batch(s) + cnn_term, rtol=0, atol=1e-5)
-    # Two threads: the dense int16 R (its worker overlaps the CNN); both within 1e-3 of fp32.
+    # Two threads: the same factored MVM on a worker thread, overlapped with the CNN.
     two = nlwfs.Reconstructor.load(files["cnn+mvm"], mvm=fm, threads=2).reconstruct_batch(s)
-    for got in (one, two):
-        assert np.linalg.norm(got - fp) / np.linalg.norm(fp) <= 1e-3
-    assert not np.array_equal(one, two)
+    np.testing.assert_array_equal(one, two)
+    assert 0 < np.linalg.norm(one - fp) / np.linalg.norm(fp) <= 1e-3
 
 
 def test_raw_pupil_images_give_the_same_estimate(cfg, sim, files):

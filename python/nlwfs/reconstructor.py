@@ -60,10 +60,10 @@ class Reconstructor:
         model and must be the one it was trained with: its config hash and, with ``check_mvm``,
         the SHA-256 of its matrix are compared with what the model recorded (``ValueError`` on a
         mismatch). A ``cnn`` model ignores it. ``precision``: ``"fp32"`` or ``"int8"`` (the
-        CNN's arithmetic; the MVM keeps the precision it was loaded with; an ``"int16-factored"``
-        MVM is used as it is on one thread, and as the dense int16 ``R`` with two).
-        ``threads``: 1 or 2 (2 = one persistent worker thread computes the MVM while the
-        calling thread runs the CNN); closed-loop runs use one thread each."""
+        CNN's arithmetic; the MVM keeps the precision it was loaded with, ``"int16-factored"``
+        included). ``threads``: 1 or 2 (2 = one persistent worker thread computes the MVM, or
+        part of it, while the calling thread runs the CNN); closed-loop runs use one thread
+        each."""
         p = os.fspath(model_path)
         if not os.path.exists(p):
             raise FileNotFoundError(f"no model file at {p}")

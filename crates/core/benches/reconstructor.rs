@@ -1,6 +1,7 @@
 //! Latency of the whole real-time reconstructor (normalised differences in, coefficients out)
 //! at quick (32 px, 216 modes) and paper (64 px, 848 modes) size: MVM alone and CNN+MVM, fp32
-//! and int8 CNN, 1 and 2 threads. Random weights (latency does not depend on their values).
+//! and int8 CNN, 1 and 2 threads. Random weights (latency does not depend on their values),
+//! except the factored MVM (paper size), built from the paper simulator's interaction matrix.
 //!
 //! Run: `cargo bench -p nlwfs-core --bench reconstructor`
 //! Besides criterion's estimates, prints per-call p50 / p99 / p99.9 over 5000 timed calls.
@@ -8,8 +9,12 @@
 use criterion::Criterion;
 use nlwfs_core::cnn::{random_model_bytes_calibrated, CnnMode, CnnModel};
 use nlwfs_core::grid::Grid;
-use nlwfs_core::mvm::Precision;
+use nlwfs_core::mvm::{
+    simulator_interaction_matrix, y_column_major_order, FactoredMvm, FactoredOptions, Mvm,
+    Precision,
+};
 use nlwfs_core::reconstructor::{CnnPrecision, MvmWeights, ReconstructorSpec};
+use nlwfs_core::{SimConfig, Simulator};
 use std::hint::black_box;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -33,8 +38,21 @@ fn percentiles(mut f: impl FnMut()) -> [f64; 3] {
     ]
 }
 
+/// The factored MVM of the paper system (alpha 0.55).
+fn paper_factored() -> Arc<FactoredMvm> {
+    let sim = Simulator::new(&SimConfig::default()).expect("simulator");
+    let a = simulator_interaction_matrix(&sim, 0.3).expect("interaction matrix");
+    let mvm = Mvm::with_alpha(a, 0.55).expect("mvm");
+    let order = y_column_major_order(sim.valid_mask(), sim.output_pixels()).expect("order");
+    Arc::new(
+        mvm.factored(Some(&order), FactoredOptions::default())
+            .expect("factored"),
+    )
+}
+
 fn bench(c: &mut Criterion) {
     let mut summary = Vec::new();
+    let factored = paper_factored();
     for (label, n, m) in [("quick", 32usize, 216usize), ("paper", 64, 848)] {
         let mask = Grid::new(n, 1.0).circular_mask(1.0);
         let nv = mask.iter().filter(|&&b| b).count();
@@ -60,30 +78,54 @@ fn bench(c: &mut Criterion) {
         g.warm_up_time(Duration::from_millis(500))
             .measurement_time(Duration::from_secs(2))
             .sample_size(30);
-        let variants: [(&str, bool, CnnPrecision, Precision); 4] = [
-            ("mvm_f32", false, CnnPrecision::Fp32, Precision::F32),
-            ("cnn_mvm_fp32", true, CnnPrecision::Fp32, Precision::F32),
+        let mut variants: Vec<(&str, bool, CnnPrecision, Precision, bool)> = vec![
+            ("mvm_f32", false, CnnPrecision::Fp32, Precision::F32, false),
+            (
+                "cnn_mvm_fp32",
+                true,
+                CnnPrecision::Fp32,
+                Precision::F32,
+                false,
+            ),
             (
                 "cnn_mvm_int8_mvm_i16",
                 true,
                 CnnPrecision::Int8,
                 Precision::I16,
+                false,
             ),
             (
                 "cnn_mvm_int8_mvm_i8",
                 true,
                 CnnPrecision::Int8,
                 Precision::I8,
+                false,
             ),
         ];
-        for (name, with_cnn, prec, mvm_prec) in variants {
+        if label == "paper" {
+            variants.push((
+                "mvm_factored",
+                false,
+                CnnPrecision::Int8,
+                Precision::I16,
+                true,
+            ));
+            variants.push((
+                "cnn_mvm_int8_mvm_factored",
+                true,
+                CnnPrecision::Int8,
+                Precision::I16,
+                true,
+            ));
+        }
+        for (name, with_cnn, prec, mvm_prec, fact) in variants {
             for threads in [1, 2] {
                 let w = MvmWeights {
                     r: r.clone(),
                     n_act: m,
                     n_meas,
                     precision: mvm_prec,
-                    factored: None,
+                    factored: fact.then(|| factored.clone()),
                 };
                 let cnn = with_cnn.then(|| model.clone());
                 let spec = match ReconstructorSpec::new(n, cnn, Some(w), prec, threads) {

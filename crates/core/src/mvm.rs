@@ -43,12 +43,14 @@
 mod calibrate;
 mod factored;
 mod kernels;
+mod worker;
 
 pub use calibrate::{
     calibrate, simulator_interaction_matrix, validation_coefficients, CalibrationOptions,
 };
 pub use factored::{y_column_major_order, FactoredMvm, FactoredOptions};
 pub use kernels::{BlockClaims, FastMvm, FastMvmOptions, Isa, Precision};
+pub use worker::MvmWorker;
 
 use crate::config::SimConfig;
 use crate::error::{Error, Result};

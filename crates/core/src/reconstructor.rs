@@ -22,7 +22,7 @@ use crate::closed_loop::{LoopInput, Reconstructor};
 use crate::cnn::{CnnForward, CnnInt8Forward, CnnMode, CnnModel};
 use crate::error::{Error, Result};
 use crate::grid::Grid;
-use crate::mvm::{FactoredMvm, FastMvm, FastMvmOptions, Precision as MvmPrecision};
+use crate::mvm::{FactoredMvm, FastMvm, FastMvmOptions, MvmWorker, Precision as MvmPrecision};
 use crate::simulator::{gather_valid, normalized_differences};
 
 /// What the reconstructor computes.
@@ -89,10 +89,10 @@ pub struct MvmWeights {
     pub n_meas: usize,
     /// Storage precision of `R` in the applier.
     pub precision: MvmPrecision,
-    /// The factored form of the same `R` ([`FactoredMvm`], from `Mvm::factored`): used instead
-    /// of the dense `R` by one-thread reconstructors (each builds its own clone of it), which
-    /// then stream about two thirds of the bytes per frame; two-thread ones keep the dense
-    /// `R` at `precision` (its worker overlaps the MVM with the CNN).
+    /// The factored form of the same `R` ([`FactoredMvm`], from `Mvm::factored`), used instead
+    /// of the dense `R` when given (each reconstructor builds its own clone of it; it streams
+    /// about two thirds of the bytes of the int16 `R` per frame). With 2 threads it runs on a
+    /// persistent worker thread ([`MvmWorker`]) while the calling thread runs the CNN.
     pub factored: Option<Arc<FactoredMvm>>,
 }
 
@@ -245,7 +245,11 @@ impl ReconstructorSpec {
         let mvm = match &self.mvm {
             Some(w) => Some(match (&w.factored, self.threads) {
                 (Some(f), 1) => MvmEngine::Factored(f.try_clone()?),
-                _ => MvmEngine::Dense(FastMvm::new(
+                (Some(f), _) => MvmEngine::Worker(Box::new(MvmWorker::new(
+                    f.try_clone()?,
+                    FastMvmOptions::default().spin,
+                )?)),
+                (None, _) => MvmEngine::Dense(FastMvm::new(
                     &w.r,
                     w.n_act,
                     w.n_meas,
@@ -279,19 +283,22 @@ impl ReconstructorSpec {
 enum MvmEngine {
     Dense(FastMvm),
     Factored(FactoredMvm),
+    /// The factored form on a worker thread (2 threads).
+    Worker(Box<MvmWorker>),
 }
 
 impl MvmEngine {
-    fn apply(&self, s: &[f32], out: &mut [f32]) -> Result<()> {
+    fn apply(&mut self, s: &[f32], out: &mut [f32]) -> Result<()> {
         match self {
             MvmEngine::Dense(f) => f.apply(s, out),
             MvmEngine::Factored(f) => f.apply(s, out),
+            MvmEngine::Worker(w) => w.apply(s, out),
         }
     }
 
-    /// `apply`, with `work` overlapped by the dense applier's worker (2 threads), else first.
+    /// `apply`, with `work` overlapped by a worker thread (2 threads), else first.
     fn apply_overlapped<T>(
-        &self,
+        &mut self,
         s: &[f32],
         out: &mut [f32],
         work: impl FnOnce() -> T,
@@ -302,6 +309,7 @@ impl MvmEngine {
                 let t = work();
                 f.apply(s, out).map(|()| t)
             }
+            MvmEngine::Worker(w) => w.apply_overlapped(s, out, work),
         }
     }
 }
@@ -402,7 +410,7 @@ impl RealtimeReconstructor {
             Mode::CnnMvm => {
                 let mut nl = std::mem::take(&mut self.cnn_out);
                 // With 2 threads the MVM's worker computes `R s` while this thread runs the CNN.
-                let r = match (&self.mvm, &mut self.cnn) {
+                let r = match (&mut self.mvm, &mut self.cnn) {
                     (Some(m), Some(c)) => m
                         .apply_overlapped(vector, out, || c.forward(s, &mut nl))
                         .and_then(|r| r),
@@ -418,7 +426,7 @@ impl RealtimeReconstructor {
     }
 
     fn mvm_apply(&mut self, vector: &[f32], out: &mut [f32]) -> Result<()> {
-        match &self.mvm {
+        match &mut self.mvm {
             Some(m) => m.apply(vector, out),
             None => Err(Error::value("mvm", "reconstructor has no MVM")),
         }
@@ -682,7 +690,7 @@ mod tests {
     }
 
     #[test]
-    fn factored_mvm_is_used_on_one_thread() {
+    fn factored_mvm_is_used_on_one_and_two_threads() {
         use crate::mvm::{simulator_interaction_matrix, FactoredOptions, Mvm};
         let sim = Simulator::new(&small_config()).unwrap();
         let (n, na, nm) = (
@@ -711,7 +719,7 @@ mod tests {
         let cnn = model(n, na, CnnMode::CnnMvm, 3);
         let mut cnn_out = vec![0f32; na];
         CnnForward::new(&cnn).forward(&map, &mut cnn_out).unwrap();
-        for (threads, want) in [(1, &want_f), (2, &want_d)] {
+        for (threads, want) in [(1, &want_f), (2, &want_f)] {
             let spec =
                 ReconstructorSpec::new(n, None, Some(w.clone()), CnnPrecision::Fp32, threads)
                     .unwrap();

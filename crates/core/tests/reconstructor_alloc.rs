@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use nlwfs_core::cnn::{random_model_bytes, CnnMode, CnnModel};
 use nlwfs_core::grid::Grid;
-use nlwfs_core::mvm::Precision;
+use nlwfs_core::mvm::{FactoredMvm, FactoredOptions, Precision};
 use nlwfs_core::reconstructor::{CnnPrecision, Mode, MvmWeights, ReconstructorSpec};
 
 mod common;
@@ -30,15 +30,34 @@ fn reconstruct_does_not_allocate() {
         .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
         .collect();
     let images: Vec<f32> = (0..4 * n * n).map(|i| ((i * 13) % 29) as f32).collect();
+    // A factored form of some matrix (allocation does not depend on its values).
+    let a: Vec<f32> = (0..n_meas * m)
+        .map(|i| {
+            if (i % n_meas) / 8 == (i / n_meas) % (n_meas / 8) {
+                1.0
+            } else {
+                1e-9
+            }
+        })
+        .collect();
+    let ginv: Vec<f32> = (0..m * m).map(|i| ((i * 7) % 5) as f32 * 0.01).collect();
+    let fact = FactoredMvm::new(&a, n_meas, m, &ginv, None, FactoredOptions::default()).unwrap();
+    let fact = Arc::new(fact);
     let mut out = vec![0f32; m];
     for threads in [1, 2] {
-        for cnn in [None, Some(model.clone())] {
+        for (cnn, factored) in [
+            (None, None),
+            (Some(model.clone()), None),
+            (None, Some(fact.clone())),
+            (Some(model.clone()), Some(fact.clone())),
+        ] {
+            let w_factored = factored.is_some();
             let w = MvmWeights {
                 r: Arc::new(r.clone()),
                 n_act: m,
                 n_meas,
                 precision: Precision::F32,
-                factored: None,
+                factored,
             };
             let spec =
                 ReconstructorSpec::new(n, cnn, Some(w), CnnPrecision::Fp32, threads).unwrap();
@@ -56,7 +75,10 @@ fn reconstruct_does_not_allocate() {
             assert!(ok);
             let mode = spec.mode();
             assert!(matches!(mode, Mode::Mvm | Mode::CnnMvm));
-            assert_eq!(allocs, 0, "{mode:?}, {threads} threads allocated");
+            assert_eq!(
+                allocs, 0,
+                "{mode:?}, {threads} threads, factored {w_factored}: allocated"
+            );
         }
     }
 }

@@ -371,8 +371,8 @@ impl Applier {
         }
     }
 
-    /// The dense precision a two-thread `Reconstructor` uses for this MVM (int16 for the
-    /// factored form, which one-thread reconstructors use as it is).
+    /// The precision of the dense `R` a `Reconstructor` is given next to the factored form
+    /// (which it uses instead when present).
     fn dense_precision(&self) -> Precision {
         match self {
             Applier::Dense(f) => f.precision(),

@@ -1,0 +1,247 @@
+//! A [`FactoredMvm`] on a persistent worker thread, so that the MVM of one frame runs while the
+//! calling thread does other work of the same frame (the CNN of CNN+MVM).
+//!
+//! [`MvmWorker::apply_overlapped`] publishes the call to the worker, runs `work` on the caller,
+//! then waits for the worker. The worker busy-waits for the next call for `spin` after each one
+//! (yielding now and then, so an oversubscribed machine is not starved), then parks; a parked
+//! worker costs a wake-up (~10-50 us) on the next call. No heap allocation, lock or thread
+//! spawn per call.
+
+use super::factored::FactoredMvm;
+use crate::error::{Error, Result};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicU8, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Call status codes.
+const OK: u8 = 0;
+const FAILED: u8 = 1;
+
+struct Shared {
+    mvm: FactoredMvm,
+    /// Generation of the latest call (0: none yet).
+    seq: AtomicU64,
+    /// Generation of the latest finished call.
+    done: AtomicU64,
+    /// Status of the latest finished call.
+    status: AtomicU8,
+    job_s: AtomicPtr<f32>,
+    job_out: AtomicPtr<f32>,
+    sleeping: AtomicBool,
+    stop: AtomicBool,
+    spin: Duration,
+}
+
+/// A [`FactoredMvm`] applied by a persistent worker thread (see the module docs).
+pub struct MvmWorker {
+    shared: Arc<Shared>,
+    handle: Option<JoinHandle<()>>,
+    gen: u64,
+}
+
+impl std::fmt::Debug for MvmWorker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MvmWorker")
+            .field("mvm", &self.shared.mvm)
+            .finish()
+    }
+}
+
+impl MvmWorker {
+    /// Moves `mvm` to a new worker thread that spins for `spin` after each call before parking.
+    pub fn new(mvm: FactoredMvm, spin: Duration) -> Result<Self> {
+        let shared = Arc::new(Shared {
+            mvm,
+            seq: AtomicU64::new(0),
+            done: AtomicU64::new(0),
+            status: AtomicU8::new(OK),
+            job_s: AtomicPtr::new(std::ptr::null_mut()),
+            job_out: AtomicPtr::new(std::ptr::null_mut()),
+            sleeping: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+            spin,
+        });
+        let sh = shared.clone();
+        let handle = std::thread::Builder::new()
+            .name("nlwfs-mvm-worker".into())
+            .spawn(move || worker_loop(&sh))
+            .map_err(|e| Error::value("threads", format!("cannot start the MVM worker: {e}")))?;
+        Ok(MvmWorker {
+            shared,
+            handle: Some(handle),
+            gen: 0,
+        })
+    }
+
+    /// Actuators (outputs).
+    pub fn n_rows(&self) -> usize {
+        self.shared.mvm.n_rows()
+    }
+    /// Measurements (inputs).
+    pub fn n_cols(&self) -> usize {
+        self.shared.mvm.n_cols()
+    }
+
+    /// `out = G^-1 (A^T s)` on the worker while `work` runs on the calling thread; returns
+    /// `work`'s result once both are done. Errors (wrong lengths, non-finite `s`) are found
+    /// before anything runs. No heap allocation.
+    pub fn apply_overlapped<T>(
+        &mut self,
+        s: &[f32],
+        out: &mut [f32],
+        work: impl FnOnce() -> T,
+    ) -> Result<T> {
+        let sh = &*self.shared;
+        if s.len() != sh.mvm.n_cols() {
+            return Err(Error::shape("s", sh.mvm.n_cols(), s.len()));
+        }
+        if out.len() != sh.mvm.n_rows() {
+            return Err(Error::shape("out", sh.mvm.n_rows(), out.len()));
+        }
+        if !crate::kernels::all_finite(s) {
+            return Err(Error::NonFinite("s"));
+        }
+        let handle = self
+            .handle
+            .as_ref()
+            .ok_or_else(|| Error::value("mvm worker", "stopped"))?;
+        let gen = self.gen + 1;
+        sh.job_s.store(s.as_ptr() as *mut f32, Ordering::Relaxed);
+        sh.job_out.store(out.as_mut_ptr(), Ordering::Relaxed);
+        // Publishes the job (the SeqCst store orders the pointer stores before it).
+        sh.seq.store(gen, Ordering::SeqCst);
+        if sh.sleeping.load(Ordering::SeqCst) {
+            handle.thread().unpark();
+        }
+        self.gen = gen;
+        let t = work();
+        // Wait for the worker: `s` and `out` stay borrowed until it is done with them.
+        let mut spins = 0u32;
+        while sh.done.load(Ordering::Acquire) != gen {
+            std::hint::spin_loop();
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(4096) {
+                if handle.is_finished() {
+                    // Cannot happen (the worker does not panic); never return while it might
+                    // still use the buffers, and it cannot: it is gone.
+                    return Err(Error::value("mvm worker", "the worker thread died"));
+                }
+                std::thread::yield_now();
+            }
+        }
+        match sh.status.load(Ordering::Acquire) {
+            OK => Ok(t),
+            _ => Err(Error::value("mvm worker", "the factored MVM failed")),
+        }
+    }
+
+    /// [`MvmWorker::apply_overlapped`] with nothing to overlap.
+    pub fn apply(&mut self, s: &[f32], out: &mut [f32]) -> Result<()> {
+        self.apply_overlapped(s, out, || ())
+    }
+}
+
+fn worker_loop(sh: &Shared) {
+    let mut last = 0u64;
+    loop {
+        let mut t0 = Instant::now();
+        let mut spins = 0u32;
+        loop {
+            if sh.seq.load(Ordering::Acquire) != last || sh.stop.load(Ordering::Relaxed) {
+                break;
+            }
+            std::hint::spin_loop();
+            spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(4096) {
+                std::thread::yield_now();
+            }
+            if spins.is_multiple_of(256) && t0.elapsed() >= sh.spin {
+                sh.sleeping.store(true, Ordering::SeqCst);
+                if sh.seq.load(Ordering::SeqCst) == last && !sh.stop.load(Ordering::SeqCst) {
+                    std::thread::park();
+                }
+                sh.sleeping.store(false, Ordering::SeqCst);
+                t0 = Instant::now();
+            }
+        }
+        if sh.stop.load(Ordering::Acquire) {
+            return;
+        }
+        let gen = sh.seq.load(Ordering::Acquire);
+        last = gen;
+        let (sp, op) = (
+            sh.job_s.load(Ordering::Relaxed),
+            sh.job_out.load(Ordering::Relaxed),
+        );
+        let (n, m) = (sh.mvm.n_cols(), sh.mvm.n_rows());
+        // SAFETY: the caller of call `gen` published these pointers (to `n` readable and `m`
+        // writable floats) before `seq`, and keeps them borrowed, untouched, until `done`
+        // reaches `gen`.
+        let r = unsafe {
+            let s = std::slice::from_raw_parts(sp as *const f32, n);
+            let out = std::slice::from_raw_parts_mut(op, m);
+            sh.mvm.apply(s, out)
+        };
+        sh.status
+            .store(if r.is_ok() { OK } else { FAILED }, Ordering::Relaxed);
+        sh.done.store(gen, Ordering::Release);
+    }
+}
+
+impl Drop for MvmWorker {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+        if let Some(h) = self.handle.take() {
+            h.thread().unpark();
+            let _ = h.join();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mvm::FactoredOptions;
+
+    fn small() -> FactoredMvm {
+        let (n_meas, n_act) = (200, 10);
+        let a: Vec<f32> = (0..n_meas * n_act)
+            .map(|i| {
+                let (j, k) = (i / n_meas, i % n_meas);
+                let d = (k as f32 - 20.0 * j as f32 - 10.0) / 6.0;
+                (-0.5 * d * d).exp()
+            })
+            .collect();
+        let ginv: Vec<f32> = (0..n_act * n_act)
+            .map(|i| if i % (n_act + 1) == 0 { 0.5 } else { 0.01 })
+            .collect();
+        FactoredMvm::new(&a, n_meas, n_act, &ginv, None, FactoredOptions::default()).unwrap()
+    }
+
+    #[test]
+    fn worker_gives_the_same_bits_and_overlaps() {
+        let direct = small();
+        let mut w = MvmWorker::new(small(), Duration::from_millis(1)).unwrap();
+        let mut want = vec![0f32; 10];
+        let mut got = vec![0f32; 10];
+        for k in 0..200 {
+            let s: Vec<f32> = (0..200).map(|i| ((i * 7 + k) % 13) as f32 * 0.1).collect();
+            direct.apply(&s, &mut want).unwrap();
+            let ran = w.apply_overlapped(&s, &mut got, || k * 2).unwrap();
+            assert_eq!(ran, k * 2);
+            assert_eq!(got, want, "call {k}");
+            if k % 50 == 0 {
+                // Let the worker park, then wake it.
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        assert!(w.apply(&[0.0; 199], &mut got).is_err());
+        assert!(w.apply(&[0.0; 200], &mut got[1..]).is_err());
+        let mut bad = vec![0f32; 200];
+        bad[3] = f32::NAN;
+        assert!(w.apply(&bad, &mut got).is_err());
+        w.apply(&[0.0; 200], &mut got).unwrap();
+        assert!(got.iter().all(|&v| v == 0.0));
+    }
+}
