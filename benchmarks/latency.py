@@ -8,7 +8,9 @@ inside the timed call):
 
 * ``nlwfs fp32`` / ``nlwfs int8``: ``nlwfs.Reconstructor.load(model, mvm=...,
   precision=..., threads=...).reconstruct(frame)`` (the public Python API, input checks
-  included); int8 is skipped with a note while the Rust int8 CNN path is not built;
+  included); int8 is skipped with a note while the Rust int8 CNN path is not built; with the
+  MVM loaded at ``precision="int16"`` and ``"int16-factored"`` too (the factored form runs on
+  the worker thread with 2 threads, overlapped with the CNN);
 * ``torch eager``: the folded network (``nlwfs_train.model.FoldedCNN``) + ``torch.mv``;
 * ``torch jit``: ``torch.jit.trace`` + ``torch.jit.freeze`` of the folded network + ``torch.mv``;
 * ``ORT fp32``: the exported ``.onnx`` in ONNX Runtime + ``torch.mv``;
@@ -300,6 +302,7 @@ def make_contenders(ctx: dict[str, Any], notes: list[str]) -> list[Contender]:
             ("fp32", ctx["mvm"], "nlwfs fp32"),
             ("int8", ctx["mvm"], "nlwfs int8"),
             ("int8", ctx["mvm_int16"], "nlwfs int8 (MVM int16)"),
+            ("int8", ctx["mvm_factored"], "nlwfs int8 (MVM int16-factored)"),
         ]
         for prec, mvm_v, label in variants:
             try:
@@ -666,6 +669,7 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
         "model_path": model_path,
         "mvm": mvm,
         "mvm_int16": nlwfs.Mvm.load(mvm_path, precision="int16"),
+        "mvm_factored": nlwfs.Mvm.load(mvm_path, precision="int16-factored"),
         "onnx_fp32": onnx_fp32,
         "onnx_int8": onnx_int8,
         "no_spin": args.no_spin,
