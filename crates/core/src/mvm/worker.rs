@@ -1,10 +1,12 @@
 //! A [`FactoredMvm`] on a persistent worker thread, so that the MVM of one frame runs while the
 //! calling thread does other work of the same frame (the CNN of CNN+MVM).
 //!
-//! [`MvmWorker::apply_overlapped`] publishes the call to the worker, runs `work` on the caller,
-//! then waits for the worker. The worker busy-waits for the next call for `spin` after each one
-//! (yielding now and then, so an oversubscribed machine is not starved), then parks; a parked
-//! worker costs a wake-up (~10-50 us) on the next call. No heap allocation, lock or thread
+//! [`MvmWorker::apply_overlapped`] publishes the call to the worker and runs `work` on the
+//! caller. Whoever of the two claims the call first (one atomic compare-exchange) computes it:
+//! normally the worker, while `work` runs; if the worker has not started by the time `work`
+//! returns (parked, or descheduled on a busy machine), the caller computes it itself, so a slow
+//! worker costs at most the one-thread time. The worker busy-waits for the next call for `spin`
+//! after each one (yielding now and then), then parks. No heap allocation, lock or thread
 //! spawn per call.
 
 use super::factored::FactoredMvm;
@@ -22,7 +24,9 @@ struct Shared {
     mvm: FactoredMvm,
     /// Generation of the latest call (0: none yet).
     seq: AtomicU64,
-    /// Generation of the latest finished call.
+    /// Generation of the latest call claimed (by the worker or the caller).
+    claim: AtomicU64,
+    /// Generation of the latest call finished by the worker.
     done: AtomicU64,
     /// Status of the latest finished call.
     status: AtomicU8,
@@ -54,6 +58,7 @@ impl MvmWorker {
         let shared = Arc::new(Shared {
             mvm,
             seq: AtomicU64::new(0),
+            claim: AtomicU64::new(0),
             done: AtomicU64::new(0),
             status: AtomicU8::new(OK),
             job_s: AtomicPtr::new(std::ptr::null_mut()),
@@ -116,7 +121,15 @@ impl MvmWorker {
         }
         self.gen = gen;
         let t = work();
-        // Wait for the worker: `s` and `out` stay borrowed until it is done with them.
+        if sh
+            .claim
+            .compare_exchange(gen - 1, gen, Ordering::AcqRel, Ordering::Acquire)
+            .is_ok()
+        {
+            // The worker has not started: compute here (it will skip this call).
+            return sh.mvm.apply(s, out).map(|()| t);
+        }
+        // The worker claimed it: `s` and `out` stay borrowed until it is done with them.
         let mut spins = 0u32;
         while sh.done.load(Ordering::Acquire) != gen {
             std::hint::spin_loop();
@@ -170,14 +183,23 @@ fn worker_loop(sh: &Shared) {
         }
         let gen = sh.seq.load(Ordering::Acquire);
         last = gen;
+        if sh
+            .claim
+            .compare_exchange(gen - 1, gen, Ordering::AcqRel, Ordering::Relaxed)
+            .is_err()
+        {
+            // The caller took this call over (or it is long gone).
+            continue;
+        }
         let (sp, op) = (
             sh.job_s.load(Ordering::Relaxed),
             sh.job_out.load(Ordering::Relaxed),
         );
         let (n, m) = (sh.mvm.n_cols(), sh.mvm.n_rows());
         // SAFETY: the caller of call `gen` published these pointers (to `n` readable and `m`
-        // writable floats) before `seq`, and keeps them borrowed, untouched, until `done`
-        // reaches `gen`.
+        // writable floats) before `seq`; our claim of `gen` means the caller has not claimed
+        // it, so it waits, with them borrowed and untouched, until `done` reaches `gen` (and
+        // call `gen + 1` cannot have been published).
         let r = unsafe {
             let s = std::slice::from_raw_parts(sp as *const f32, n);
             let out = std::slice::from_raw_parts_mut(op, m);
@@ -235,6 +257,14 @@ mod tests {
                 // Let the worker park, then wake it.
                 std::thread::sleep(Duration::from_millis(5));
             }
+        }
+        // A parked worker is often overtaken by the caller: same bits either way.
+        for k in 0..20 {
+            std::thread::sleep(Duration::from_millis(2));
+            let s: Vec<f32> = (0..200).map(|i| ((i * 3 + k) % 11) as f32 * 0.1).collect();
+            direct.apply(&s, &mut want).unwrap();
+            w.apply(&s, &mut got).unwrap();
+            assert_eq!(got, want);
         }
         assert!(w.apply(&[0.0; 199], &mut got).is_err());
         assert!(w.apply(&[0.0; 200], &mut got[1..]).is_err());
