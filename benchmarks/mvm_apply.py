@@ -9,7 +9,8 @@ Contenders, all fed the same valid-pixel measurement vectors (6456 float32, x th
   when installed, else OpenBLAS's own ``*_set_num_threads`` through ctypes);
 * ``torch.mv``: on the same R (``torch.from_numpy``, no copy), ``torch.set_num_threads(t)``;
 * ``nlwfs fp32 / int16 / int8``: ``nlwfs.Mvm.load(path, precision=p, threads=t).reconstruct(v)``
-  (the public Python API, input checks included).
+  (the public Python API, input checks included); ``nlwfs int16-factored`` (one thread): the
+  factored form ``G^-1 (A^T s)``, its floors computed at the int16 buffer's bandwidth.
 
 Timing: ``time.perf_counter_ns`` around each call, the garbage collector off; the contenders run
 in rounds (a block of calls each, in an order shuffled per round by a seeded RNG, a few untimed
@@ -422,6 +423,18 @@ def _run(args: argparse.Namespace, tmp: Path, log: Callable[[str], None]) -> int
                     p,
                     nl_bytes[p],
                     lambda i, m=m: m.reconstruct(rows_v[i]),
+                )
+            )
+        if t == 1:
+            # The factored form G^-1 (A^T s) (one thread); its floors use int16's bandwidth.
+            mf = nlwfs.Mvm.load(path, precision="int16-factored")
+            contenders.append(
+                Contender(
+                    "nlwfs int16-factored",
+                    1,
+                    "int16",
+                    mf.weight_bytes,
+                    lambda i, m=mf: m.reconstruct(rows_v[i]),
                 )
             )
 

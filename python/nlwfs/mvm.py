@@ -159,6 +159,11 @@ class Mvm:
         return int(self._m.threads)
 
     @property
+    def weight_bytes(self) -> int:
+        """Bytes of stored matrices :meth:`reconstruct` reads per call (at its precision)."""
+        return int(self._m.weight_bytes)
+
+    @property
     def config_hash(self) -> str:
         return self.config.hash()
 

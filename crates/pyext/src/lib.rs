@@ -371,6 +371,13 @@ impl Applier {
         }
     }
 
+    fn weight_bytes(&self) -> usize {
+        match self {
+            Applier::Dense(f) => f.weight_bytes(),
+            Applier::Factored(f) => f.weight_bytes(),
+        }
+    }
+
     /// The precision of the dense `R` a `Reconstructor` is given next to the factored form
     /// (which it uses instead when present).
     fn dense_precision(&self) -> Precision {
@@ -501,6 +508,11 @@ impl Mvm {
     #[getter]
     fn threads(&self) -> usize {
         self.fast.threads()
+    }
+    /// Bytes of stored matrices the applier reads per call.
+    #[getter]
+    fn weight_bytes(&self) -> usize {
+        self.fast.weight_bytes()
     }
 
     /// Reconstruction matrix R `(n_act, n_meas)` float32 (a copy).
