@@ -40,6 +40,12 @@ pub struct Workspace {
 }
 
 impl Simulator {
+    /// The valid-pixel mask of `cfg` (`n_out x n_out`, row-major: output pixel centres within
+    /// the pupil), what [`Simulator::valid_mask`] returns, without building the simulator.
+    pub fn valid_mask_for(cfg: &SimConfig) -> Vec<bool> {
+        Grid::new(cfg.output_pixels, cfg.diameter_m).circular_mask(cfg.diameter_m)
+    }
+
     /// Build the system described by `cfg`.
     pub fn new(cfg: &SimConfig) -> Result<Self> {
         cfg.validate()?;
@@ -48,7 +54,7 @@ impl Simulator {
         let amp = pupil_mask.iter().map(|&b| b as u8 as f32).collect();
         let wfs = Odwfs::new(cfg, amp)?;
         let dm = DeformableMirror::new(cfg)?;
-        let valid_mask = Grid::new(cfg.output_pixels, cfg.diameter_m).circular_mask(cfg.diameter_m);
+        let valid_mask = Self::valid_mask_for(cfg);
         let valid_idx = (0..valid_mask.len()).filter(|&i| valid_mask[i]).collect();
         Ok(Simulator {
             cfg: cfg.clone(),

@@ -320,10 +320,10 @@ impl Applier {
                 // The y map in column-major order (fewer chunks), if the geometry is known.
                 let order = match mvm.config() {
                     Some(cfg) => {
-                        let sim = nlwfs_core::Simulator::new(&cfg?)?;
+                        let cfg = cfg?;
                         Some(nlwfs_core::mvm::y_column_major_order(
-                            sim.valid_mask(),
-                            sim.output_pixels(),
+                            &nlwfs_core::Simulator::valid_mask_for(&cfg),
+                            cfg.output_pixels,
                         )?)
                     }
                     None => None,

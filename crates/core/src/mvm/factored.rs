@@ -28,7 +28,9 @@
 //! `(a0 + a1) + (a2 + a3)`, then the 16 lanes by the halving tree 8, 4, 2, 1, then multiplied
 //! by the actuator's scale. `G^-1 y` follows [`FastMvm`]'s canonical order.
 
-use super::kernels::{FastMvm, FastMvmOptions, Isa, Precision};
+#[cfg(target_arch = "x86_64")]
+use super::kernels::reduce8_avx as reduce8;
+use super::kernels::{tree16, FastMvm, FastMvmOptions, Isa, Precision};
 use crate::error::{Error, Result};
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -416,17 +418,6 @@ fn flat_mut(v: &mut [FLine]) -> &mut [f32] {
     unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut f32, v.len() * 16) }
 }
 
-/// Sum of 16 lanes by the halving tree 8, 4, 2, 1.
-fn tree16(t: &[f32; CH]) -> f32 {
-    let mut u = [0f32; 8];
-    for l in 0..8 {
-        u[l] = t[l] + t[l + 8];
-    }
-    let v = [u[0] + u[4], u[1] + u[5], u[2] + u[6], u[3] + u[7]];
-    let w = [v[0] + v[2], v[1] + v[3]];
-    w[0] + w[1]
-}
-
 /// The reference kernel (the canonical order of the module docs).
 fn dots_portable(ofs: &[u32], idx: &[u16], vals: &[i16], sp: &[f32], sc: &[f32], y: &mut [f32]) {
     for (j, o) in y.iter_mut().enumerate() {
@@ -515,15 +506,6 @@ unsafe fn dots_avx512(
         );
         *o = reduce8(u) * sc[j];
     }
-}
-
-/// `(u0..u8)` summed by the tree 4, 2, 1 (the tail of [`tree16`]).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn reduce8(u: __m256) -> f32 {
-    let v = _mm_add_ps(_mm256_castps256_ps128(u), _mm256_extractf128_ps::<1>(u));
-    let w = _mm_add_ps(v, _mm_movehl_ps(v, v));
-    _mm_cvtss_f32(_mm_add_ss(w, _mm_shuffle_ps::<1>(w, w)))
 }
 
 /// # Safety

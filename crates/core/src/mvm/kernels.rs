@@ -450,6 +450,11 @@ fn reduce32_scalar(l: &[f32; 32]) -> f32 {
     for i in 0..16 {
         t[i] = l[i] + l[i + 16];
     }
+    tree16(&t)
+}
+
+/// Sum of 16 lanes by the halving tree 8, 4, 2, 1 (also the factored MVM's reduction).
+pub(super) fn tree16(t: &[f32; 16]) -> f32 {
     let mut u = [0.0f32; 8];
     for i in 0..8 {
         u[i] = t[i] + t[i + 8];
@@ -457,6 +462,15 @@ fn reduce32_scalar(l: &[f32; 32]) -> f32 {
     let v = [u[0] + u[4], u[1] + u[5], u[2] + u[6], u[3] + u[7]];
     let w = [v[0] + v[2], v[1] + v[3]];
     w[0] + w[1]
+}
+
+/// The 8 lanes of `u` summed by the halving tree 4, 2, 1: the tail of [`tree16`] in AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+pub(super) fn reduce8_avx(u: __m256) -> f32 {
+    let v = _mm_add_ps(_mm256_castps256_ps128(u), _mm256_extractf128_ps::<1>(u));
+    let w = _mm_add_ps(v, _mm_movehl_ps(v, v));
+    _mm_cvtss_f32(_mm_add_ss(w, _mm_shuffle_ps::<1>(w, w)))
 }
 
 /// Weight element types of the float path.
@@ -557,20 +571,12 @@ mod x86_float {
         let t = _mm512_add_ps(a0, a1);
         let lo = _mm512_castps512_ps256(t);
         let hi = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(t)));
-        let u = _mm256_add_ps(lo, hi);
-        let v = _mm_add_ps(_mm256_castps256_ps128(u), _mm256_extractf128_ps::<1>(u));
-        let w = _mm_add_ps(v, _mm_movehl_ps(v, v));
-        let z = _mm_add_ss(w, _mm_shuffle_ps::<1>(w, w));
-        _mm_cvtss_f32(z)
+        reduce8_avx(_mm256_add_ps(lo, hi))
     }
 
     #[target_feature(enable = "avx2")]
     unsafe fn reduce32_avx2(a0: __m256, a1: __m256, a2: __m256, a3: __m256) -> f32 {
-        let u = _mm256_add_ps(_mm256_add_ps(a0, a2), _mm256_add_ps(a1, a3));
-        let v = _mm_add_ps(_mm256_castps256_ps128(u), _mm256_extractf128_ps::<1>(u));
-        let w = _mm_add_ps(v, _mm_movehl_ps(v, v));
-        let z = _mm_add_ss(w, _mm_shuffle_ps::<1>(w, w));
-        _mm_cvtss_f32(z)
+        reduce8_avx(_mm256_add_ps(_mm256_add_ps(a0, a2), _mm256_add_ps(a1, a3)))
     }
 
     /// AVX-512 float path for rows `r0..r1`; 4 rows x 2 accumulators in flight.
