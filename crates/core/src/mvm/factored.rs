@@ -18,7 +18,8 @@
 //!
 //! Measurement order: the x-map response of an actuator is elongated along x and the y-map
 //! response along y, so with the y map in column-major order both are contiguous runs of the
-//! measurement vector and fewer chunks are needed (about 18 % fewer at paper size than row-major).
+//! measurement vector and fewer chunks are needed (at paper size 146 per actuator against 178 in
+//! row-major order, a numpy check of this session's calibration).
 //! [`FactoredMvm::new`] takes that order as a permutation (`sp[k] = s[order[k]]`); the
 //! measurement vector `s` given to [`FactoredMvm::apply`] is in the usual order.
 //!
