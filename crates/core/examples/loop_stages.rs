@@ -55,7 +55,7 @@ fn main() {
         "atmosphere phase",
         "dm phase",
         "residual",
-        "strehl + rms",
+        "rms (strehl: sensor)",
         "sensor, noiseless",
         "sensor with noise",
         "map to vector",
@@ -79,7 +79,7 @@ fn main() {
             *r = a - *r;
         }
         stamps[3] = Instant::now();
-        std::hint::black_box(metrics.strehl_and_rms(&dm_phase));
+        std::hint::black_box(metrics.rms(&dm_phase));
         stamps[4] = Instant::now();
         sim.measure_phase_into(&dm_phase, None, None, &mut ws, &mut map)
             .unwrap();

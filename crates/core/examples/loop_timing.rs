@@ -1,7 +1,11 @@
-//! Time per closed-loop iteration at paper size on one core, MVM in fp32 and int16:
-//! `cargo run --release -p nlwfs-core --example loop_timing`.
+//! Time per closed-loop iteration at paper size on one core, MVM in fp32, int16 and
+//! int16-factored (the best of `reps` runs of 300 iterations each):
+//! `cargo run --release -p nlwfs-core --example loop_timing -- [reps]`.
 use nlwfs_core::closed_loop::{LoopInput, LoopRunner, Reconstructor};
-use nlwfs_core::mvm::{simulator_interaction_matrix, FastMvm, FastMvmOptions, Mvm, Precision};
+use nlwfs_core::mvm::{
+    simulator_interaction_matrix, y_column_major_order, FactoredMvm, FactoredOptions, FastMvm,
+    FastMvmOptions, Mvm, Precision,
+};
 use nlwfs_core::{SimConfig, Simulator};
 use std::time::Instant;
 
@@ -12,7 +16,18 @@ impl Reconstructor for Fast {
     }
 }
 
+struct Factored(FactoredMvm);
+impl Reconstructor for Factored {
+    fn reconstruct(&mut self, i: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
+        self.0.apply(i.vector, out)
+    }
+}
+
 fn main() {
+    let reps: usize = std::env::args()
+        .nth(1)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(1);
     let cfg = SimConfig {
         iterations: 300,
         r0_m: 0.1,
@@ -27,6 +42,8 @@ fn main() {
         .num_threads(1)
         .build()
         .unwrap();
+    let order = y_column_major_order(sim.valid_mask(), sim.output_pixels()).unwrap();
+    let mut recs: Vec<(String, Box<dyn Reconstructor>)> = Vec::new();
     for prec in [Precision::F32, Precision::I16] {
         let f = mvm
             .fast(FastMvmOptions {
@@ -34,17 +51,27 @@ fn main() {
                 ..FastMvmOptions::default()
             })
             .unwrap();
-        let mut rec = Fast(f);
-        let mut atm = nlwfs_core::atmosphere::Atmosphere::new(&cfg, 1).unwrap();
-        let t = Instant::now();
-        let tr = pool
-            .install(|| runner.run_with(&mut atm, &mut rec, 0, 0))
-            .unwrap();
-        let dt = t.elapsed().as_secs_f64();
+        recs.push((format!("{prec:?}"), Box::new(Fast(f))));
+    }
+    let f = mvm
+        .factored(Some(&order), FactoredOptions::default())
+        .unwrap();
+    recs.push(("int16-factored".into(), Box::new(Factored(f))));
+    for (name, rec) in recs.iter_mut() {
+        let mut best = f64::INFINITY;
+        let mut strehl = 0.0;
+        for _ in 0..reps.max(1) {
+            let mut atm = nlwfs_core::atmosphere::Atmosphere::new(&cfg, 1).unwrap();
+            let t = Instant::now();
+            let tr = pool
+                .install(|| runner.run_with(&mut atm, rec.as_mut(), 0, 0))
+                .unwrap();
+            best = best.min(t.elapsed().as_secs_f64());
+            strehl = *tr.strehl.last().unwrap();
+        }
         println!(
-            "{prec:?}: {:.3} ms per iteration (one core), final Strehl {:.3}",
-            1e3 * dt / cfg.iterations as f64,
-            tr.strehl.last().unwrap()
+            "{name}: {:.3} ms per iteration (one core), final Strehl {strehl:.3}",
+            1e3 * best / cfg.iterations as f64,
         );
     }
 }

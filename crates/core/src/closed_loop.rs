@@ -3,8 +3,9 @@
 //!
 //! Step `k` (time `k dt`):
 //! 1. residual phase `phi_res = phi_atm(t_k) - phi_DM(c_k)` (rad at the sensing wavelength);
-//! 2. record the on-axis Strehl and the piston-removed RMS of `phi_res` over the pupil;
-//! 3. the sensor measures `phi_res` (photon noise from the run's own stream);
+//! 2. record the piston-removed RMS of `phi_res` over the pupil;
+//! 3. the sensor measures `phi_res` (photon noise from the run's own stream); its on-axis focal
+//!    sample gives the Strehl ratio of `phi_res` (no separate pass over the pupil);
 //! 4. the reconstructor returns `c_hat` (DM coefficients, rad per influence function);
 //! 5. `c_{k+1} = clip((1 - leakage) c_k + gain c_hat)`, applied at step `k + 1` (one frame of
 //!    delay); clipping at `+-stroke_limit_rad` is counted;
@@ -206,10 +207,10 @@ impl<'a> LoopRunner<'a> {
                 *r = a - *r;
             }
             let residual = &dm_phase;
-            let (strehl, rms) = self.metrics.strehl_and_rms(residual);
-            trace.strehl.push(strehl as f32);
-            trace.residual_rms.push(rms as f32);
+            trace.residual_rms.push(self.metrics.rms(residual) as f32);
             sim.measure_phase_into(residual, self.photons, Some(&mut rng), &mut ws, &mut map)?;
+            // The sensor computes the on-axis focal sample of the residual anyway.
+            trace.strehl.push(sim.last_strehl(&ws) as f32);
             sim.map_to_vector(&map, &mut vector)?;
             let input = LoopInput {
                 map: &map,
@@ -300,7 +301,13 @@ mod tests {
         let m = PupilMetrics::new(&amp);
         for k in 0..cfg.iterations {
             atm.phase_into(&mut ph).unwrap();
-            assert!((t.strehl[k] as f64 - m.strehl(&ph)).abs() < 1e-6);
+            // The loop's Strehl is the sensor's on-axis focal sample (fp32 transforms).
+            let s = m.strehl(&ph);
+            assert!(
+                (t.strehl[k] as f64 - s).abs() < 2e-6 * s.max(1e-3),
+                "step {k}"
+            );
+            assert!((t.residual_rms[k] as f64 - m.rms(&ph)).abs() < 1e-6);
             atm.step(cfg.dt_s()).unwrap();
         }
     }

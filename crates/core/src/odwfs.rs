@@ -71,6 +71,8 @@ pub struct Odwfs {
     scale_out: f32,
     /// |F_raw|^2 -> fraction of input light per focal pixel.
     scale_focal: f32,
+    /// `1 / (sum amp)^2`: |F_raw(0, 0)|^2 -> on-axis Strehl ratio.
+    inv_sum_amp2: f64,
 }
 
 impl std::fmt::Debug for Odwfs {
@@ -114,6 +116,9 @@ pub struct OdwfsWorkspace {
     rowq: Vec<Complex32>,
     /// Strip path: y beam, the focal rows `v` folded along `u`, `[M][Q]`; transformed in place.
     rowy: Vec<Complex32>,
+    /// Strip path: the first `nb * LANES` bins of every active row's transform, as strips
+    /// `[nb][active row]` (split re/im), what the column transforms read.
+    cols: Vec<Row>,
     rows: Vec<Complex32>,
     t: Vec<Complex32>,
     ft: Vec<Complex32>,
@@ -122,6 +127,8 @@ pub struct OdwfsWorkspace {
     g: Vec<Complex32>,
     fold2: Vec<Complex32>,
     scratch: Vec<Complex32>,
+    /// `|F_raw|^2` of the on-axis focal sample of the last [`Odwfs::pupil_images`] call.
+    on_axis: f64,
 }
 
 /// The g-ODWFS amplitude filters `(T+, T-)` at normalised focal coordinate `x` in [-1, 1].
@@ -168,6 +175,7 @@ impl Odwfs {
             ));
         }
         let npix: f64 = amp.iter().map(|&a| (a as f64) * (a as f64)).sum();
+        let sum_amp: f64 = amp.iter().map(|&a| a as f64).sum();
         if npix <= 0.0 {
             return Err(Error::config("diameter_m", "the aperture holds no pixel"));
         }
@@ -285,6 +293,7 @@ impl Odwfs {
             strips,
             scale_out: scale_out as f32,
             scale_focal: scale_focal as f32,
+            inv_sum_amp2: 1.0 / (sum_amp * sum_amp),
         })
     }
 
@@ -313,16 +322,19 @@ impl Odwfs {
         let z = Complex32::default();
         let r = Row::default();
         let (m, q, no) = (self.m, self.q_out, self.n_out);
-        let (sp, sq, gx, rowq, rowy) = match &self.strips {
+        let (sp, sq, gx, rowq, rowy, cols) = match &self.strips {
             Some(st) => (
                 vec![r; self.p],
                 vec![r; q],
                 vec![r; st.nb * no],
                 vec![z; 2 * no * q],
                 vec![z; m * q],
+                vec![r; st.nb * self.active_rows.len()],
             ),
             None => Default::default(),
         };
+        // The strip path transforms one row at a time in the first row of `rows`.
+        let nrows = if general { self.active_rows.len() } else { 1 };
         let g = |len: usize| if general { vec![z; len] } else { Vec::new() };
         OdwfsWorkspace {
             strip_p: sp,
@@ -330,7 +342,8 @@ impl Odwfs {
             gx,
             rowq,
             rowy,
-            rows: vec![z; self.active_rows.len() * self.row_stride()],
+            cols,
+            rows: vec![z; nrows * self.row_stride()],
             t: g(m * self.p),
             ft: g(m * m),
             f: g(m * m),
@@ -338,6 +351,7 @@ impl Odwfs {
             g: g(no * m),
             fold2: g(no * q),
             scratch: vec![z; self.scratch_len],
+            on_axis: 0.0,
         }
     }
 
@@ -397,6 +411,8 @@ impl Odwfs {
             }
         }
         transpose_square(&ws.ft, &mut ws.f, m);
+        let c = (m - 1) / 2;
+        ws.on_axis = abs2_f64(ws.ft[c * m + c]);
     }
 
     /// `exp(i phase)` on the aperture and the length-`P` transform of every active row, into
@@ -417,6 +433,32 @@ impl Odwfs {
             );
             row[b..].fill(Complex32::default());
             self.fft_p.process_with_scratch(row, &mut ws.scratch);
+        }
+    }
+
+    /// Strip path: `exp(i phase)` and the length-`P` transform of every active row (in the
+    /// first row of `ws.rows`), its first `nb * LANES` bins kept as strips in `ws.cols`.
+    #[inline(always)]
+    fn row_transforms_strips(&self, st: &Strips, phase: &[f32], ws: &mut OdwfsWorkspace) {
+        let (n, p) = (self.n, self.p);
+        let nr = self.active_rows.len();
+        for (ri, &y) in self.active_rows.iter().enumerate() {
+            let row = &mut ws.rows[..p];
+            let (a, b) = self.spans[ri];
+            row[..a].fill(Complex32::default());
+            kernels::cis_row(
+                &phase[y * n + a..y * n + b],
+                &self.tw[a..b],
+                self.tw[y],
+                &self.amp[y * n + a..y * n + b],
+                &mut row[a..b],
+            );
+            row[b..].fill(Complex32::default());
+            self.fft_p.process_with_scratch(row, &mut ws.scratch);
+            for bi in 0..st.nb {
+                let u0 = bi * LANES;
+                ws.cols[bi * nr + ri] = load_row(&row[u0..(u0 + LANES).min(p)]);
+            }
         }
     }
 
@@ -572,11 +614,11 @@ impl Odwfs {
         out: [&mut [f32]; 4],
     ) {
         let (n, p, m, q, no) = (self.n, self.p, self.m, self.q_out, self.n_out);
-        let rs = self.row_stride();
         let [xp, xm, yp, ym] = out;
         let nb = st.nb;
         let qb = q / LANES;
-        self.row_transforms(phase, ws);
+        self.row_transforms_strips(st, phase, ws);
+        let nr = self.active_rows.len();
         // Rows below `half` are gathered; the rest is zero padding (not read when `P >= 2n`).
         let upper_zero = p >= 2 * n;
         let half = if upper_zero { p / 2 } else { p };
@@ -584,15 +626,13 @@ impl Odwfs {
             ws.rowy.fill(Complex32::default());
         }
         for b in 0..nb {
-            let u0 = b * LANES;
-            let lanes = LANES.min(p - u0);
+            let cols = &ws.cols[b * nr..(b + 1) * nr];
             for (y, dst) in ws.strip_p[..half].iter_mut().enumerate() {
                 let ri = if y < n { st.row_of[y] } else { u32::MAX };
                 *dst = if ri == u32::MAX {
                     Row::default()
                 } else {
-                    let base = ri as usize * rs + u0;
-                    load_row(&ws.rows[base..base + lanes])
+                    cols[ri as usize]
                 };
             }
             st.col_p.process(&mut ws.strip_p, upper_zero);
@@ -615,6 +655,13 @@ impl Odwfs {
                 } else {
                     add_row(x, dst);
                 }
+            }
+            // The on-axis sample (u = v = (M - 1)/2; the twiddles have unit modulus).
+            let c = (m - 1) / 2;
+            if b == c / LANES {
+                let r = ws.strip_p[st.col_p.slot(c)];
+                let l = c % LANES;
+                ws.on_axis = abs2_f64(Complex32::new(r.re[l], r.im[l]));
             }
             // x beam, v transform: keep the n_out rows Y.
             st.col_q.process(&mut ws.strip_q, false);
@@ -677,6 +724,14 @@ impl Odwfs {
         }
     }
 
+    /// On-axis Strehl ratio `|sum A exp(i phi)|^2 / |sum A|^2` of the phase of the last
+    /// [`Odwfs::pupil_images`] call on `ws` (the on-axis focal sample, which the sensor computes
+    /// anyway: `M` is odd). Agrees with [`crate::strehl::PupilMetrics::strehl`] to float
+    /// rounding of the transforms (tested).
+    pub fn last_strehl(&self, ws: &OdwfsWorkspace) -> f64 {
+        ws.on_axis * self.inv_sum_amp2
+    }
+
     /// Focal-plane intensity on the filter square (`M x M`, `[v][u]`), as fractions of the
     /// input light per focal pixel (before the filters and the beam split).
     pub fn focal_intensity(&self, phase: &[f32], ws: &mut OdwfsWorkspace) -> Result<Vec<f32>> {
@@ -698,6 +753,13 @@ impl Odwfs {
         kernels::abs2_scaled(&ws.f, self.scale_focal, &mut out);
         Ok(out)
     }
+}
+
+/// `|z|^2` in double precision.
+#[inline(always)]
+fn abs2_f64(z: Complex32) -> f64 {
+    let (re, im) = (z.re as f64, z.im as f64);
+    re * re + im * im
 }
 
 /// `LANES` interleaved complex values (fewer: the rest zero) as a split [`Row`].
@@ -1088,6 +1150,46 @@ mod tests {
                 let a = img[r * 64 + c];
                 let b = img[2 * 4096 + c * 64 + r];
                 assert!((a - b).abs() < 1e-5 * peak, "{a} {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn on_axis_sample_is_the_strehl_ratio() {
+        // The sensor's on-axis focal sample against the direct f64 sum of PupilMetrics, on both
+        // paths, at paper size and on a small grid, flat and aberrated (Strehl 1 down to ~0.05).
+        use crate::strehl::PupilMetrics;
+        for cfg in [SimConfig::default(), small_cfg()] {
+            let n = cfg.pupil_pixels;
+            let amp = aperture(&cfg);
+            let metrics = PupilMetrics::new(&amp);
+            let strip = Odwfs::new(&cfg, amp.clone()).unwrap();
+            let general = Odwfs::new(&cfg, amp).unwrap().general_path();
+            let no = cfg.output_pixels;
+            let mut img = vec![0f32; 4 * no * no];
+            for (k, rms) in [0.0f32, 0.3, 1.0, 1.7].into_iter().enumerate() {
+                let phase: Vec<f32> = (0..n * n)
+                    .map(|i| {
+                        let (y, x) = ((i / n) as f32, (i % n) as f32);
+                        rms * ((0.37 * x + 0.11 * y + k as f32).sin()
+                            + (0.05 * x * y / n as f32).cos()
+                            + 0.2 * x / n as f32)
+                    })
+                    .collect();
+                let direct = metrics.strehl(&phase);
+                for wfs in [&strip, &general] {
+                    let mut ws = wfs.workspace();
+                    wfs.pupil_images(&phase, &mut ws, &mut img).unwrap();
+                    let s = wfs.last_strehl(&ws);
+                    assert!(
+                        (s - direct).abs() <= 2e-6 * direct.max(1e-3),
+                        "n {n} rms {rms} strips {}: {s} vs {direct}",
+                        wfs.uses_strips()
+                    );
+                }
+                if rms == 0.0 {
+                    assert!((direct - 1.0).abs() < 1e-12);
+                }
             }
         }
     }

@@ -158,6 +158,12 @@ impl Simulator {
         Ok(())
     }
 
+    /// On-axis Strehl ratio of the phase of the last measurement made with `ws` (the sensor's
+    /// on-axis focal sample, free: see [`Odwfs::last_strehl`]).
+    pub fn last_strehl(&self, ws: &Workspace) -> f64 {
+        self.wfs.last_strehl(&ws.wfs)
+    }
+
     /// Replace `images` (fractions of the light) by Poisson photon counts for `photons` in total.
     pub fn add_photon_noise(&self, images: &mut [f32], photons: f64, rng: &mut ChaCha8Rng) {
         add_poisson_noise(rng, photons as f32, images);

@@ -25,6 +25,8 @@ pub struct PupilMetrics {
     amp: Vec<f32>,
     sum_amp: f64,
     pixels: usize,
+    /// Index of the first pixel with a nonzero amplitude.
+    first: Option<usize>,
 }
 
 impl PupilMetrics {
@@ -61,7 +63,9 @@ impl PupilMetrics {
         }
         let sum_amp = amplitude.iter().map(|&a| a as f64).sum();
         let pixels = amplitude.iter().filter(|&&a| a != 0.0).count();
+        let first = amplitude.iter().position(|&a| a != 0.0);
         PupilMetrics {
+            first,
             spans,
             amp,
             sum_amp,
@@ -87,11 +91,12 @@ impl PupilMetrics {
         (re * re + im * im) / (self.sum_amp * self.sum_amp)
     }
 
-    /// Piston-removed RMS of `phase` over the pupil (rad), amplitude-weighted.
+    /// Piston-removed RMS of `phase` over the pupil (rad), amplitude-weighted. One pass: the
+    /// moments are taken about the phase of the first pupil pixel, which lies within a few RMS
+    /// of the mean, so that a large piston does not cancel the variance away.
     pub fn rms(&self, phase: &[f32]) -> f64 {
-        let mut sum = [0f64; 2];
-        moments(phase, &self.spans, &self.amp, 0.0, &mut sum);
-        self.rms_about(phase, sum[0] / self.sum_amp)
+        let shift = self.first.map_or(0.0, |k| phase[k]);
+        self.rms_about(phase, shift as f64)
     }
 
     /// `(strehl, rms)` of `phase`: one pass for the Strehl and the mean, a short one for the RMS.
