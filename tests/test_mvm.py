@@ -127,6 +127,25 @@ def test_int16_factored_within_budget_and_same_loop(tmp_path, cfg, sim, mvm):
     assert np.abs(s32[:, -40:].mean(1) - sf[:, -40:].mean(1)).max() < 0.005
 
 
+def test_from_interaction_matrix_at_each_precision(cfg, sim, mvm):
+    # Another alpha from the same A (what the alpha sweeps of `nlwfs reproduce` do), applied
+    # dense in fp32 and factored: both against the Tikhonov solve in float64.
+    ia, alpha = mvm.interaction_matrix, mvm.alpha * 3.0
+    rng = np.random.default_rng(8)
+    s = sim.to_vector(
+        sim.measure_batch(rng.normal(0, 0.3, (8, sim.num_actuators)), photons=1e6, seed=3)
+    )
+    g = ia.T.astype(np.float64) @ ia + alpha * np.eye(ia.shape[1])
+    direct = np.linalg.solve(g, ia.T @ s.T.astype(np.float64)).T
+    for prec, tol in (("fp32", 1e-5), ("int16-factored", 1e-3)):
+        m = nlwfs.Mvm.from_interaction_matrix(ia, alpha, cfg, precision=prec)
+        assert m.precision == prec and m.alpha == pytest.approx(alpha)
+        got = m.reconstruct_batch(s)
+        assert np.linalg.norm(got - direct) / np.linalg.norm(direct) <= tol, prec
+    with pytest.raises(ValueError, match="precision"):
+        nlwfs.Mvm.from_interaction_matrix(ia, alpha, cfg, precision="int4")
+
+
 def test_bad_input(sim, mvm):
     with pytest.raises(ValueError):
         mvm.reconstruct(np.zeros(7))

@@ -168,10 +168,25 @@ def test_loop_task_is_idempotent_and_matches_closed_loop(tmp_path: Path) -> None
         "out": str(tmp_path / "t.npz"),
     }
     r1 = R.loop_task(task)
-    ref = nlwfs.closed_loop(lcfg, mvm, runs=2, seed=3, progress=False)
+    # The loop tasks apply the MVM at LOOP_MVM_PRECISION unless the spec names one.
+    assert r1["mvm_precision"] == R.LOOP_MVM_PRECISION == "int16-factored"
+    fast = nlwfs.Mvm.load(tmp_path / "m.safetensors", precision=R.LOOP_MVM_PRECISION)
+    ref = nlwfs.closed_loop(lcfg, fast, runs=2, seed=3, progress=False)
     assert r1["summary"]["strehl_mean_pct"] == pytest.approx(
         ref.summary(last=5)["strehl_mean_pct"], rel=1e-6
     )
+    t32 = {
+        **task,
+        "rec": {**task["rec"], "precision": "fp32"},
+        "out": str(tmp_path / "t32.npz"),
+    }
+    r32 = R.loop_task(t32)
+    assert r32["mvm_precision"] == "fp32"
+    ref32 = nlwfs.closed_loop(lcfg, mvm, runs=2, seed=3, progress=False)
+    assert r32["summary"]["strehl_mean_pct"] == pytest.approx(
+        ref32.summary(last=5)["strehl_mean_pct"], rel=1e-6
+    )
+    assert abs(r32["summary"]["strehl_mean_pct"] - r1["summary"]["strehl_mean_pct"]) < 0.5
     with np.load(tmp_path / "t.npz") as z:
         assert z["strehl"].shape == (2, 20)
     mtime = os.stat(tmp_path / "t.npz").st_mtime_ns

@@ -60,7 +60,9 @@ class Mvm:
         alphas: list[float] | None = None,
     ) -> Mvm: ...
     @staticmethod
-    def from_interaction_matrix(a: NDArray[np.float32], alpha: float, config_json: str) -> Mvm: ...
+    def from_interaction_matrix(
+        a: NDArray[np.float32], alpha: float, config_json: str, precision: str = "fp32"
+    ) -> Mvm: ...
     @staticmethod
     def load(
         path: str, config_json: str | None = None, precision: str = "fp32", threads: int = 1

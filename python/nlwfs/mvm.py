@@ -80,14 +80,18 @@ class Mvm:
         return cls(native, cfg, simulator)
 
     @classmethod
-    def from_interaction_matrix(cls, a: ArrayLike, alpha: float, config: Config) -> Mvm:
-        """An MVM from a given interaction matrix ``(n_meas, n_act)`` and alpha."""
+    def from_interaction_matrix(
+        cls, a: ArrayLike, alpha: float, config: Config, precision: str = "fp32"
+    ) -> Mvm:
+        """An MVM from a given interaction matrix ``(n_meas, n_act)`` and alpha, applied at
+        ``precision`` (see :meth:`load`; one thread)."""
         arr = np.ascontiguousarray(a, dtype=np.float32)
         if arr.ndim != 2 or not np.all(np.isfinite(arr)):
             raise ValueError("`a` must be a finite 2-D (n_meas, n_act) array")
-        return cls(
-            _native.Mvm.from_interaction_matrix(arr, float(alpha), config.core_json()), config
+        native = _native.Mvm.from_interaction_matrix(
+            arr, float(alpha), config.core_json(), str(precision)
         )
+        return cls(native, config)
 
     @classmethod
     def load(

@@ -634,10 +634,21 @@ def _markdown(
         f"| training | {plan.epochs} epochs, lr 1e-3 x0.5 every {plan.lr_step}, batch "
         f"{plan.batch_size}, eps {plan.eps:g}{', bf16 autocast' if plan.bf16 else ', fp32'} |"
     )
+    precs = sorted({str(r["mvm_precision"]) for r in t2 if r.get("mvm_precision")})
+    prec_s = (
+        f"; MVM applied in {', '.join(precs)}"
+        + (
+            " (the fp32 Strehl within 0.01 percentage points: `benchmarks/loop_precision.py`)"
+            if precs == ["int16-factored"]
+            else ""
+        )
+        if precs
+        else ""
+    )
     add(
         f"| closed loop | {plan.runs} runs x {plan.iterations} iterations, statistic over the "
         f"last {plan.last}; seed {plan.loop_seed} (alpha scan: {plan.scan_runs} runs, seed "
-        f"{plan.scan_seed}) |"
+        f"{plan.scan_seed}){prec_s} |"
     )
     add(
         f"| machine | {machine['cpu']}, {machine['cores']} cores, {machine['memory_gib']} GiB; "

@@ -556,6 +556,19 @@ def cnn_backend() -> str:
 
 _REC_CACHE: dict[str, Any] = {}
 
+#: The precision at which the closed-loop tasks apply every MVM (alone and in CNN+MVM), unless a
+#: spec names its own ``"precision"``: ``int16-factored`` gives the fp32 Strehl (paired runs in
+#: ``benchmarks/loop_precision.py`` differ by 0.01 percentage points) at about 1.7x the speed of
+#: the fp32 MVM per call.
+LOOP_MVM_PRECISION = "int16-factored"
+
+
+def mvm_precision(spec: dict[str, Any]) -> str | None:
+    """The precision at which the reconstructor spec ``spec`` applies its MVM (None: no MVM)."""
+    if spec["kind"] == "cnn":
+        return None
+    return str(spec.get("precision", LOOP_MVM_PRECISION))
+
 
 def load_reconstructor(spec: dict[str, Any], threads: int = 1) -> Any:
     """A reconstructor from a task's ``rec`` spec (cached per process):
@@ -565,6 +578,8 @@ def load_reconstructor(spec: dict[str, Any], threads: int = 1) -> Any:
       another Tikhonov alpha;
     - ``{"kind": "cnn", "model": PATH}`` / ``{"kind": "cnn+mvm", "model": PATH, "mvm": PATH}``:
       an exported CNN (``nlwfs.Reconstructor``, or :class:`NumpyCNN` where it is missing).
+
+    Every MVM is applied at ``spec.get("precision", LOOP_MVM_PRECISION)``.
     """
     from .mvm import Mvm
 
@@ -572,17 +587,18 @@ def load_reconstructor(spec: dict[str, Any], threads: int = 1) -> Any:
     if key in _REC_CACHE:
         return _REC_CACHE[key]
     kind = spec["kind"]
+    prec = mvm_precision(spec) or LOOP_MVM_PRECISION
     if kind == "mvm":
-        rec: Any = Mvm.load(spec["mvm"])
+        rec: Any = Mvm.load(spec["mvm"], precision=prec)
     elif kind == "mvm_alpha":
         base = Mvm.load(spec["mvm"])
         rec = Mvm.from_interaction_matrix(
-            base.interaction_matrix, float(spec["alpha"]), base.config
+            base.interaction_matrix, float(spec["alpha"]), base.config, precision=prec
         )
     elif kind in ("cnn", "cnn+mvm"):
         import nlwfs
 
-        mvm = Mvm.load(spec["mvm"]) if kind == "cnn+mvm" else None
+        mvm = Mvm.load(spec["mvm"], precision=prec) if kind == "cnn+mvm" else None
         if hasattr(nlwfs, "Reconstructor"):
             rec = nlwfs.Reconstructor.load(
                 spec["model"], mvm=mvm, precision="fp32", threads=int(threads)
@@ -643,6 +659,7 @@ def loop_task(task: dict[str, Any]) -> dict[str, Any]:
         "per_run_pct": [float(x) for x in per_run],
         "elapsed_s": dt,
         "backend": _backend_of(rec),
+        "mvm_precision": mvm_precision(task["rec"]),
     }
     _save_npz_atomic(
         out,
@@ -1298,6 +1315,7 @@ def _grid_rows(ctx: Context, stage: str, res: list[dict[str, Any]]) -> list[dict
                 "iterations": r["iterations"],
                 "per_run_pct": r["per_run_pct"],
                 "backend": r["backend"],
+                "mvm_precision": r.get("mvm_precision", mvm_precision(r["rec"])),
                 "elapsed_s": r["elapsed_s"],
                 "task": r["id"],
             }

@@ -432,14 +432,18 @@ impl Mvm {
         Self::wrap(mvm, ApplyKind::Dense(Precision::F32), 1)
     }
 
-    /// Build from an interaction matrix `(n_meas, n_act)` and a given alpha.
+    /// Build from an interaction matrix `(n_meas, n_act)` and a given alpha, applied at
+    /// `precision` (as in `load`; one thread).
     #[staticmethod]
+    #[pyo3(signature = (a, alpha, config_json, precision="fp32"))]
     fn from_interaction_matrix(
         py: Python<'_>,
         a: PyReadonlyArrayDyn<'_, f32>,
         alpha: f64,
         config_json: &str,
+        precision: &str,
     ) -> PyResult<Self> {
+        let prec = self::precision(precision)?;
         let cfg = SimConfig::from_json(config_json).map_err(to_py)?;
         let shape = a.shape().to_vec();
         if shape.len() != 2 {
@@ -455,7 +459,7 @@ impl Mvm {
             .detach(|| nlwfs_core::mvm::Mvm::with_alpha(m, alpha))
             .map_err(to_py)?
             .with_config(&cfg);
-        Self::wrap(mvm, ApplyKind::Dense(Precision::F32), 1)
+        py.detach(|| Self::wrap(mvm, prec, 1))
     }
 
     /// Load a saved MVM; refuses a file made for another config when `config_json` is given.
