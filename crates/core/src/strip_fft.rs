@@ -10,13 +10,16 @@
 //! three complex twiddle multiplications per four points), a final radix-2 pass when
 //! `log2 n` is odd. The output is in bit-reversed order: bin `k` is at row
 //! [`StripFft::slot`]`(k)`. Unnormalised, like rustfft: forward `X[k] = sum_j x[j] e^{-2 pi i jk/n}`,
-//! inverse with `e^{+2 pi i jk/n}`. Portable code, compiled also for AVX2 and AVX-512 and
-//! dispatched at run time (same operations in the same order: bit-identical).
+//! inverse with `e^{+2 pi i jk/n}`. Explicit AVX-512 (one `__m512` per half row) and AVX2 + FMA
+//! kernels chosen at run time, and a portable fallback; the twiddle products are fused
+//! multiply-adds in all of them, so they give the same bits. Strips of 256 rows and more (64
+//! KiB and more) run depth first after the first pass, so that the later passes stay in L1
+//! (`cargo test -p nlwfs-core --release strip_fft_timing -- --ignored --nocapture`).
 
 use crate::kernels::dispatched;
 
 /// Columns per strip.
-pub const LANES: usize = 8;
+pub const LANES: usize = 16;
 
 /// One row of a strip: `LANES` complex values, split into real and imaginary parts.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -104,6 +107,12 @@ impl StripFft {
     pub fn process(&self, data: &mut [Row], upper_zero: bool) {
         assert_eq!(data.len(), self.n, "strip length");
         #[cfg(target_arch = "x86_64")]
+        if crate::kernels::has_avx512() {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            unsafe { avx512::strip_fft(data, &self.tw, self.inverse, upper_zero) };
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
         if crate::kernels::has_avx2_fma() {
             // SAFETY: the CPU supports AVX (checked just above).
             unsafe { avx::strip_fft(data, &self.tw, self.inverse, upper_zero) };
@@ -113,10 +122,12 @@ impl StripFft {
     }
 }
 
-/// `(x * w)` for one lane, `w = (wr, wi)`.
+/// `(x * w)` for one lane, `w = (wr, wi)`, with fused multiply-adds (`fma(xr, wr, -xi wi)`,
+/// `fma(xr, wi, xi wr)`): four operations where the vector kernels have FMA units, and the same
+/// bits everywhere (a fused multiply-add rounds once, in hardware or in libm).
 #[inline(always)]
 fn cmul(xr: f32, xi: f32, wr: f32, wi: f32) -> (f32, f32) {
-    (xr * wr - xi * wi, xr * wi + xi * wr)
+    (xr.mul_add(wr, -(xi * wi)), xr.mul_add(wi, xi * wr))
 }
 
 dispatched! {
@@ -203,29 +214,33 @@ fn fused_pass<const INV: bool, const ZERO: bool>(data: &mut [Row], s: usize, tws
     }
 }
 
-/// Explicit AVX version (`Row` = one `__m256` of real parts and one of imaginary parts): the
-/// same operations in the same order as the portable code (no FMA), so bit-identical to it.
+/// Explicit AVX2 + FMA version (`Row` = `LANES / 8` `__m256` of real parts and as many of
+/// imaginary parts): the same operations in the same order as the portable code, so
+/// bit-identical to it.
 #[cfg(target_arch = "x86_64")]
 mod avx {
     use super::{Row, LANES};
     use std::arch::x86_64::*;
 
-    /// A row as two vectors.
+    const H: usize = LANES / 8;
+
+    /// A row as vectors.
     #[derive(Clone, Copy)]
     struct V {
-        re: __m256,
-        im: __m256,
+        re: [__m256; H],
+        im: [__m256; H],
     }
 
     /// # Safety
     /// `p` points to a valid `Row` (64-byte aligned); AVX is enabled in the caller.
     #[inline(always)]
     unsafe fn load(p: *const Row) -> V {
+        let f = p as *const f32;
         // SAFETY: see the function's contract.
         unsafe {
             V {
-                re: _mm256_load_ps(p as *const f32),
-                im: _mm256_load_ps((p as *const f32).add(LANES)),
+                re: std::array::from_fn(|h| _mm256_load_ps(f.add(8 * h))),
+                im: std::array::from_fn(|h| _mm256_load_ps(f.add(LANES + 8 * h))),
             }
         }
     }
@@ -234,10 +249,22 @@ mod avx {
     /// As for `load`.
     #[inline(always)]
     unsafe fn store(p: *mut Row, v: V) {
+        let f = p as *mut f32;
         // SAFETY: see the function's contract.
         unsafe {
-            _mm256_store_ps(p as *mut f32, v.re);
-            _mm256_store_ps((p as *mut f32).add(LANES), v.im);
+            for h in 0..H {
+                _mm256_store_ps(f.add(8 * h), v.re[h]);
+                _mm256_store_ps(f.add(LANES + 8 * h), v.im[h]);
+            }
+        }
+    }
+
+    /// Lane-wise `f` on the real and on the imaginary parts.
+    #[inline(always)]
+    fn zip(a: V, b: V, f: impl Fn(__m256, __m256) -> __m256) -> V {
+        V {
+            re: std::array::from_fn(|h| f(a.re[h], b.re[h])),
+            im: std::array::from_fn(|h| f(a.im[h], b.im[h])),
         }
     }
 
@@ -246,12 +273,7 @@ mod avx {
     #[inline(always)]
     unsafe fn add(a: V, b: V) -> V {
         // SAFETY: see the function's contract.
-        unsafe {
-            V {
-                re: _mm256_add_ps(a.re, b.re),
-                im: _mm256_add_ps(a.im, b.im),
-            }
-        }
+        zip(a, b, |x, y| unsafe { _mm256_add_ps(x, y) })
     }
 
     /// # Safety
@@ -259,12 +281,7 @@ mod avx {
     #[inline(always)]
     unsafe fn sub(a: V, b: V) -> V {
         // SAFETY: see the function's contract.
-        unsafe {
-            V {
-                re: _mm256_sub_ps(a.re, b.re),
-                im: _mm256_sub_ps(a.im, b.im),
-            }
-        }
+        zip(a, b, |x, y| unsafe { _mm256_sub_ps(x, y) })
     }
 
     /// `x * (wr + i wi) = (xr wr - xi wi, xr wi + xi wr)`, as the portable `cmul`.
@@ -276,114 +293,366 @@ mod avx {
         // SAFETY: see the function's contract.
         unsafe {
             V {
-                re: _mm256_sub_ps(_mm256_mul_ps(x.re, wr), _mm256_mul_ps(x.im, wi)),
-                im: _mm256_add_ps(_mm256_mul_ps(x.re, wi), _mm256_mul_ps(x.im, wr)),
+                re: std::array::from_fn(|h| {
+                    _mm256_fmsub_ps(x.re[h], wr, _mm256_mul_ps(x.im[h], wi))
+                }),
+                im: std::array::from_fn(|h| {
+                    _mm256_fmadd_ps(x.re[h], wi, _mm256_mul_ps(x.im[h], wr))
+                }),
             }
         }
     }
 
-    /// # Safety
-    /// AVX is enabled in the caller; `data.len()` is a multiple of `s`, `tws.len() >= s / 4`.
-    #[inline(always)]
-    unsafe fn fused_pass<const INV: bool, const ZERO: bool>(
-        data: &mut [Row],
-        s: usize,
-        tws: &[[f32; 6]],
-    ) {
-        let q = s / 4;
-        for blk in data.chunks_exact_mut(s) {
-            let p = blk.as_mut_ptr();
-            for (j, w) in tws.iter().enumerate().take(q) {
-                // SAFETY: rows j + k q < s of this block; AVX enabled (contract).
-                unsafe {
-                    let zero = V {
-                        re: _mm256_setzero_ps(),
-                        im: _mm256_setzero_ps(),
-                    };
-                    let x0 = load(p.add(j));
-                    let x1 = load(p.add(j + q));
-                    let (x2, x3) = if ZERO {
-                        (zero, zero)
-                    } else {
-                        (load(p.add(j + 2 * q)), load(p.add(j + 3 * q)))
-                    };
-                    let a = add(x0, x2);
-                    let c = sub(x0, x2);
-                    let b = add(x1, x3);
-                    let d = sub(x1, x3);
-                    // e = -i d (forward) or +i d (inverse); negation flips the sign bit,
-                    // as the portable `-x`.
-                    let sign = _mm256_set1_ps(-0.0);
-                    let e = if INV {
-                        V {
-                            re: _mm256_xor_ps(d.im, sign),
-                            im: d.re,
-                        }
-                    } else {
-                        V {
-                            re: d.im,
-                            im: _mm256_xor_ps(d.re, sign),
-                        }
-                    };
-                    let bw = |k: usize| _mm256_broadcast_ss(&w[k]);
-                    store(p.add(j), add(a, b));
-                    store(p.add(j + q), cmul(sub(a, b), bw(2), bw(3)));
-                    store(p.add(j + 2 * q), cmul(add(c, e), bw(0), bw(1)));
-                    store(p.add(j + 3 * q), cmul(sub(c, e), bw(4), bw(5)));
-                }
-            }
-        }
-    }
-
-    /// The AVX strip FFT kernel (see `StripFft::process`).
+    /// `(-i d)` (forward) or `(+i d)` (inverse); negation flips the sign bit, as the portable
+    /// `-x`.
     ///
     /// # Safety
-    /// The CPU supports AVX; `data.len()` is a power of two and `tw` its twiddle table.
-    #[target_feature(enable = "avx")]
-    pub(super) unsafe fn strip_fft(
-        data: &mut [Row],
-        tw: &[[f32; 6]],
-        inverse: bool,
-        upper_zero: bool,
-    ) {
-        let n = data.len();
-        let mut s = n;
-        let mut off = 0;
-        let mut first = true;
-        while s >= 4 {
-            let q = s / 4;
-            let tws = &tw[off..off + q];
-            // SAFETY: AVX is enabled here; `s` divides `n`.
-            unsafe {
-                match (inverse, first && upper_zero) {
-                    (false, false) => fused_pass::<false, false>(data, s, tws),
-                    (false, true) => fused_pass::<false, true>(data, s, tws),
-                    (true, false) => fused_pass::<true, false>(data, s, tws),
-                    (true, true) => fused_pass::<true, true>(data, s, tws),
+    /// AVX is enabled in the caller.
+    #[inline(always)]
+    unsafe fn rot<const INV: bool>(d: V) -> V {
+        // SAFETY: see the function's contract.
+        unsafe {
+            let sign = _mm256_set1_ps(-0.0);
+            if INV {
+                V {
+                    re: std::array::from_fn(|h| _mm256_xor_ps(d.im[h], sign)),
+                    im: d.re,
+                }
+            } else {
+                V {
+                    re: d.im,
+                    im: std::array::from_fn(|h| _mm256_xor_ps(d.re[h], sign)),
                 }
             }
-            off += q;
-            s = q;
-            first = false;
         }
-        if s == 2 {
-            for pair in data.chunks_exact_mut(2) {
-                let p = pair.as_mut_ptr();
-                // SAFETY: rows 0 and 1 of the pair; AVX enabled here.
+    }
+
+    /// # Safety
+    /// AVX is enabled in the caller.
+    #[inline(always)]
+    unsafe fn zero() -> V {
+        // SAFETY: see the function's contract.
+        unsafe {
+            V {
+                re: [_mm256_setzero_ps(); H],
+                im: [_mm256_setzero_ps(); H],
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX is enabled in the caller.
+    #[inline(always)]
+    unsafe fn splat(x: &f32) -> __m256 {
+        // SAFETY: see the function's contract.
+        unsafe { _mm256_broadcast_ss(x) }
+    }
+
+    super::strip_kernel!("avx2,fma");
+}
+
+/// Explicit AVX-512 version (`Row` = one `__m512` of real parts and one of imaginary parts,
+/// `LANES = 16`): the same operations in the same order as the portable code, so bit-identical
+/// to it.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{Row, LANES};
+    use std::arch::x86_64::*;
+
+    const _: () = assert!(LANES == 16);
+
+    #[derive(Clone, Copy)]
+    struct V {
+        re: __m512,
+        im: __m512,
+    }
+
+    /// # Safety
+    /// `p` points to a valid `Row` (64-byte aligned); AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn load(p: *const Row) -> V {
+        let f = p as *const f32;
+        // SAFETY: see the function's contract.
+        unsafe {
+            V {
+                re: _mm512_load_ps(f),
+                im: _mm512_load_ps(f.add(LANES)),
+            }
+        }
+    }
+
+    /// # Safety
+    /// As for `load`.
+    #[inline(always)]
+    unsafe fn store(p: *mut Row, v: V) {
+        let f = p as *mut f32;
+        // SAFETY: see the function's contract.
+        unsafe {
+            _mm512_store_ps(f, v.re);
+            _mm512_store_ps(f.add(LANES), v.im);
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn add(a: V, b: V) -> V {
+        // SAFETY: see the function's contract.
+        unsafe {
+            V {
+                re: _mm512_add_ps(a.re, b.re),
+                im: _mm512_add_ps(a.im, b.im),
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn sub(a: V, b: V) -> V {
+        // SAFETY: see the function's contract.
+        unsafe {
+            V {
+                re: _mm512_sub_ps(a.re, b.re),
+                im: _mm512_sub_ps(a.im, b.im),
+            }
+        }
+    }
+
+    /// As the portable `cmul`.
+    ///
+    /// # Safety
+    /// AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn cmul(x: V, wr: __m512, wi: __m512) -> V {
+        // SAFETY: see the function's contract.
+        unsafe {
+            V {
+                re: _mm512_fmsub_ps(x.re, wr, _mm512_mul_ps(x.im, wi)),
+                im: _mm512_fmadd_ps(x.re, wi, _mm512_mul_ps(x.im, wr)),
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn neg(x: __m512) -> __m512 {
+        // SAFETY: see the function's contract.
+        unsafe {
+            _mm512_castsi512_ps(_mm512_xor_si512(
+                _mm512_castps_si512(x),
+                _mm512_set1_epi32(i32::MIN),
+            ))
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn rot<const INV: bool>(d: V) -> V {
+        // SAFETY: see the function's contract.
+        unsafe {
+            if INV {
+                V {
+                    re: neg(d.im),
+                    im: d.re,
+                }
+            } else {
+                V {
+                    re: d.im,
+                    im: neg(d.re),
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn zero() -> V {
+        // SAFETY: see the function's contract.
+        unsafe {
+            V {
+                re: _mm512_setzero_ps(),
+                im: _mm512_setzero_ps(),
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512F is enabled in the caller.
+    #[inline(always)]
+    unsafe fn splat(x: &f32) -> __m512 {
+        // SAFETY: see the function's contract.
+        unsafe { _mm512_set1_ps(*x) }
+    }
+
+    super::strip_kernel!("avx512f,avx2,fma");
+}
+
+/// The fused passes and the strip FFT driver over a module's `V`, `load`, `store`, `add`,
+/// `sub`, `cmul`, `rot`, `zero` and `splat`, compiled with the target feature `$feat`.
+#[cfg(target_arch = "x86_64")]
+macro_rules! strip_kernel {
+    ($feat:literal) => {
+        /// # Safety
+        /// The vector ISA is enabled in the caller; `data.len()` is a multiple of `s`,
+        /// `tws.len() >= s / 4`.
+        #[inline(always)]
+        unsafe fn fused_pass<const INV: bool, const ZERO: bool>(
+            data: &mut [Row],
+            s: usize,
+            tws: &[[f32; 6]],
+        ) {
+            let q = s / 4;
+            for blk in data.chunks_exact_mut(s) {
+                let p = blk.as_mut_ptr();
+                for (j, w) in tws.iter().enumerate().take(q) {
+                    // SAFETY: rows j + k q < s of this block; the ISA is enabled (contract).
+                    unsafe {
+                        let x0 = load(p.add(j));
+                        let x1 = load(p.add(j + q));
+                        let (x2, x3) = if ZERO {
+                            (zero(), zero())
+                        } else {
+                            (load(p.add(j + 2 * q)), load(p.add(j + 3 * q)))
+                        };
+                        let a = add(x0, x2);
+                        let c = sub(x0, x2);
+                        let b = add(x1, x3);
+                        let d = sub(x1, x3);
+                        let e = rot::<INV>(d);
+                        store(p.add(j), add(a, b));
+                        store(p.add(j + q), cmul(sub(a, b), splat(&w[2]), splat(&w[3])));
+                        store(
+                            p.add(j + 2 * q),
+                            cmul(add(c, e), splat(&w[0]), splat(&w[1])),
+                        );
+                        store(
+                            p.add(j + 3 * q),
+                            cmul(sub(c, e), splat(&w[4]), splat(&w[5])),
+                        );
+                    }
+                }
+            }
+        }
+
+        /// All passes of a transform of length `data.len()` (a power of two >= 2) with the
+        /// twiddle table `tw` from its own length on, no zero rows.
+        ///
+        /// # Safety
+        /// The ISA is enabled in the caller.
+        #[inline(always)]
+        unsafe fn rest(data: &mut [Row], tw: &[[f32; 6]], inverse: bool) {
+            let n = data.len();
+            let mut s = n;
+            let mut off = 0;
+            while s >= 4 {
+                let q = s / 4;
+                let tws = &tw[off..off + q];
+                // SAFETY: the ISA is enabled (contract); `s` divides `n`.
                 unsafe {
-                    let x0 = load(p);
-                    if first && upper_zero {
-                        store(p.add(1), x0);
+                    if inverse {
+                        fused_pass::<true, false>(data, s, tws)
                     } else {
-                        let x1 = load(p.add(1));
+                        fused_pass::<false, false>(data, s, tws)
+                    }
+                }
+                off += q;
+                s = q;
+            }
+            if s == 2 {
+                for pair in data.chunks_exact_mut(2) {
+                    let p = pair.as_mut_ptr();
+                    // SAFETY: rows 0 and 1 of the pair; the ISA is enabled (contract).
+                    unsafe {
+                        let (x0, x1) = (load(p), load(p.add(1)));
                         store(p, add(x0, x1));
                         store(p.add(1), sub(x0, x1));
                     }
                 }
             }
         }
-    }
+
+        /// The strip FFT kernel (see `StripFft::process`).
+        ///
+        /// # Safety
+        /// The CPU supports the ISA; `data.len()` is a power of two and `tw` its twiddle table.
+        #[target_feature(enable = $feat)]
+        pub(super) unsafe fn strip_fft(
+            data: &mut [Row],
+            tw: &[[f32; 6]],
+            inverse: bool,
+            upper_zero: bool,
+        ) {
+            let n = data.len();
+            // Long strips (from 256 rows, 64 KiB and more at 16 lanes): the first pass over
+            // the whole strip, then the blocks of `n / 4` rows one at a time through all later
+            // passes (they stay in L1). The same operations per element as pass by pass.
+            if n >= super::DEPTH_FIRST_MIN {
+                let q = n / 4;
+                // SAFETY: the ISA is enabled here; `n` is a multiple of itself.
+                unsafe {
+                    match (inverse, upper_zero) {
+                        (false, false) => fused_pass::<false, false>(data, n, &tw[..q]),
+                        (false, true) => fused_pass::<false, true>(data, n, &tw[..q]),
+                        (true, false) => fused_pass::<true, false>(data, n, &tw[..q]),
+                        (true, true) => fused_pass::<true, true>(data, n, &tw[..q]),
+                    }
+                }
+                if q >= 2 {
+                    for blk in data.chunks_exact_mut(q) {
+                        // SAFETY: as above; `blk` has `q` rows, a power of two >= 2.
+                        unsafe { rest(blk, &tw[q..], inverse) };
+                    }
+                }
+                return;
+            }
+            let mut s = n;
+            let mut off = 0;
+            let mut first = true;
+            while s >= 4 {
+                let q = s / 4;
+                let tws = &tw[off..off + q];
+                // SAFETY: the ISA is enabled here; `s` divides `n`.
+                unsafe {
+                    match (inverse, first && upper_zero) {
+                        (false, false) => fused_pass::<false, false>(data, s, tws),
+                        (false, true) => fused_pass::<false, true>(data, s, tws),
+                        (true, false) => fused_pass::<true, false>(data, s, tws),
+                        (true, true) => fused_pass::<true, true>(data, s, tws),
+                    }
+                }
+                off += q;
+                s = q;
+                first = false;
+            }
+            if s == 2 {
+                for pair in data.chunks_exact_mut(2) {
+                    let p = pair.as_mut_ptr();
+                    // SAFETY: rows 0 and 1 of the pair; the ISA is enabled here.
+                    unsafe {
+                        let x0 = load(p);
+                        if first && upper_zero {
+                            store(p.add(1), x0);
+                        } else {
+                            let x1 = load(p.add(1));
+                            store(p, add(x0, x1));
+                            store(p.add(1), sub(x0, x1));
+                        }
+                    }
+                }
+            }
+        }
+    };
 }
+#[cfg(target_arch = "x86_64")]
+use strip_kernel;
+
+/// Strip length from which the vector kernels go depth first (see `strip_kernel`).
+#[cfg(target_arch = "x86_64")]
+const DEPTH_FIRST_MIN: usize = 256;
 
 #[cfg(test)]
 mod tests {
