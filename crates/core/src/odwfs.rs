@@ -102,6 +102,25 @@ struct Strips {
     w_lane: Vec<Row>,
     /// `T+`, `T-` padded with zeros to `nb * LANES`.
     t_pad: [Vec<f32>; 2],
+    /// Rows of `ws.cols` per strip: `n` with [`RowStrips`] (every pupil row), else the active
+    /// rows.
+    nr: usize,
+    /// The row transforms on strips of `LANES` pupil rows (when `n` is a multiple of `LANES`
+    /// and `P >= 2n`); `None`: one row at a time by rustfft.
+    rows: Option<RowStrips>,
+}
+
+/// Tables of the row transforms on strips: strip `ys` holds the pupil rows
+/// `LANES ys .. LANES (ys + 1)` as lanes and the pupil columns `x` as strip rows.
+#[derive(Debug, Clone)]
+struct RowStrips {
+    /// The aperture transposed: `[ys][x]`, lanes = rows.
+    amp_t: Vec<[f32; LANES]>,
+    /// The row pre-twiddle `tw[y]` of each strip's lanes.
+    tw_y: Vec<[f32; LANES]>,
+    /// Per strip, the columns `[lo, hi)` (whole blocks of `LANES`) outside which all its rows
+    /// have zero amplitude: zero there, no `exp(i .)` computed.
+    span: Vec<(usize, usize)>,
 }
 
 /// Per-thread buffers of the sensor model.
@@ -192,7 +211,7 @@ impl Odwfs {
             })
             .collect();
         // Stage-1 pre-twiddle exp(+2 pi i k c_M / P), c_M = (M - 1)/2, reduced exactly.
-        let tw = (0..n)
+        let tw: Vec<f32> = (0..n)
             .map(|k| {
                 let num = ((k * (m - 1)) % (2 * p)) as f64;
                 let mut ph = TAU * num / (2 * p) as f64;
@@ -235,10 +254,38 @@ impl Odwfs {
             && p >= LANES)
             .then(|| {
                 let nb = m.div_ceil(LANES);
+                let rows = (n.is_multiple_of(LANES) && p >= 2 * n).then(|| {
+                    let mut amp_t = vec![[0f32; LANES]; n / LANES * n];
+                    let mut tw_y = vec![[0f32; LANES]; n / LANES];
+                    for y in 0..n {
+                        let (ys, l) = (y / LANES, y % LANES);
+                        tw_y[ys][l] = tw[y];
+                        for x in 0..n {
+                            amp_t[ys * n + x][l] = amp[y * n + x];
+                        }
+                    }
+                    let span = (0..n / LANES)
+                        .map(|ys| {
+                            let used = |x: usize| amp_t[ys * n + x].iter().any(|&a| a != 0.0);
+                            let lo = (0..n).find(|&x| used(x)).unwrap_or(0) / LANES * LANES;
+                            let hi = (0..n).rev().find(|&x| used(x)).map_or(0, |x| x + 1);
+                            (lo, hi.next_multiple_of(LANES).max(lo))
+                        })
+                        .collect();
+                    RowStrips { amp_t, tw_y, span }
+                });
                 let mut row_of = vec![u32::MAX; n];
-                for (i, &y) in active_rows.iter().enumerate() {
-                    row_of[y] = i as u32;
-                }
+                let nr = if rows.is_some() {
+                    for (y, r) in row_of.iter_mut().enumerate() {
+                        *r = y as u32;
+                    }
+                    n
+                } else {
+                    for (i, &y) in active_rows.iter().enumerate() {
+                        row_of[y] = i as u32;
+                    }
+                    active_rows.len()
+                };
                 let w_lane = (0..nb)
                     .map(|b| {
                         let mut r = Row::default();
@@ -264,6 +311,8 @@ impl Odwfs {
                     row_of,
                     w_lane,
                     t_pad: [pad(&t_plus), pad(&t_minus)],
+                    nr,
+                    rows,
                 }
             });
         // Units: pupil dA = (D/n)^2, focal du = 1/(q D), output dx' = D/n_out; amplitude
@@ -329,7 +378,7 @@ impl Odwfs {
                 vec![r; st.nb * no],
                 vec![z; 2 * no * q],
                 vec![z; m * q],
-                vec![r; st.nb * self.active_rows.len()],
+                vec![r; st.nb * st.nr],
             ),
             None => Default::default(),
         };
@@ -436,12 +485,22 @@ impl Odwfs {
         }
     }
 
-    /// Strip path: `exp(i phase)` and the length-`P` transform of every active row (in the
-    /// first row of `ws.rows`), its first `nb * LANES` bins kept as strips in `ws.cols`.
+    /// Strip path: `exp(i phase)` and the length-`P` transform of every pupil row, its first
+    /// `nb * LANES` bins kept as strips in `ws.cols` (`[nb][row]`, lanes = bins).
     #[inline(always)]
     fn row_transforms_strips(&self, st: &Strips, phase: &[f32], ws: &mut OdwfsWorkspace) {
+        if let Some(rows) = &st.rows {
+            #[cfg(target_arch = "x86_64")]
+            if kernels::has_avx512() {
+                // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (checked just above).
+                unsafe { row_strips_avx512(self, st, rows, phase, ws) };
+                return;
+            }
+            row_strips_portable(self, st, rows, phase, ws);
+            return;
+        }
         let (n, p) = (self.n, self.p);
-        let nr = self.active_rows.len();
+        let nr = st.nr;
         for (ri, &y) in self.active_rows.iter().enumerate() {
             let row = &mut ws.rows[..p];
             let (a, b) = self.spans[ri];
@@ -618,7 +677,7 @@ impl Odwfs {
         let nb = st.nb;
         let qb = q / LANES;
         self.row_transforms_strips(st, phase, ws);
-        let nr = self.active_rows.len();
+        let nr = st.nr;
         // Rows below `half` are gathered; the rest is zero padding (not read when `P >= 2n`).
         let upper_zero = p >= 2 * n;
         let half = if upper_zero { p / 2 } else { p };
@@ -752,6 +811,155 @@ impl Odwfs {
         let mut out = vec![0f32; self.m * self.m];
         kernels::abs2_scaled(&ws.f, self.scale_focal, &mut out);
         Ok(out)
+    }
+}
+
+/// The row transforms on strips of `LANES` pupil rows ([`RowStrips`]), portable version: per
+/// strip, `amp exp(i (phase + tw[x] + tw[y]))` with the rows as lanes (`exp(i 0)` where the
+/// amplitude is 0; zero outside the strip's span), the strip FFT of length `P` (upper half zero), and the first `nb` blocks of
+/// `LANES` bins transposed into `ws.cols[b][y]` (lanes = bins). The AVX-512 version computes the
+/// same operations in the same order (bit-identical).
+fn row_strips_portable(
+    o: &Odwfs,
+    st: &Strips,
+    rows: &RowStrips,
+    phase: &[f32],
+    ws: &mut OdwfsWorkspace,
+) {
+    let (n, p) = (o.n, o.p);
+    for ys in 0..n / LANES {
+        let y0 = ys * LANES;
+        let strip = &mut ws.strip_p;
+        let (lo, hi) = rows.span[ys];
+        strip[..lo].fill(Row::default());
+        strip[hi..p / 2].fill(Row::default());
+        for (x, dst) in strip.iter_mut().enumerate().take(hi).skip(lo) {
+            let a = &rows.amp_t[ys * n + x];
+            for l in 0..LANES {
+                let v = if a[l] != 0.0 {
+                    phase[(y0 + l) * n + x]
+                } else {
+                    0.0
+                };
+                let (sn, cs) = kernels::sincos(v + o.tw[x] + rows.tw_y[ys][l]);
+                dst.re[l] = a[l] * cs;
+                dst.im[l] = a[l] * sn;
+            }
+        }
+        st.col_p.process(strip, true);
+        for b in 0..st.nb {
+            for k in 0..LANES {
+                let r = strip[st.col_p.slot(b * LANES + k)];
+                for l in 0..LANES {
+                    let d = &mut ws.cols[b * n + y0 + l];
+                    d.re[k] = r.re[l];
+                    d.im[k] = r.im[l];
+                }
+            }
+        }
+    }
+}
+
+/// `r[c]` <- column `c` of the 16 x 16 matrix whose rows are `r` (unpack, shuffle within
+/// 128-bit lanes, then two rounds of 128-bit lane shuffles).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline]
+fn transpose16(r: &mut [std::arch::x86_64::__m512; 16]) {
+    use std::arch::x86_64::*;
+    let mut t = [_mm512_setzero_ps(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    // r[4 i + j], 128-bit lane L: column 4 L + j of rows 4 i .. 4 i + 3.
+    for i in 0..4 {
+        r[4 * i] = _mm512_shuffle_ps::<0x44>(t[4 * i], t[4 * i + 2]);
+        r[4 * i + 1] = _mm512_shuffle_ps::<0xEE>(t[4 * i], t[4 * i + 2]);
+        r[4 * i + 2] = _mm512_shuffle_ps::<0x44>(t[4 * i + 1], t[4 * i + 3]);
+        r[4 * i + 3] = _mm512_shuffle_ps::<0xEE>(t[4 * i + 1], t[4 * i + 3]);
+    }
+    for i in 0..2 {
+        for j in 0..4 {
+            t[8 * i + j] = _mm512_shuffle_f32x4::<0x88>(r[8 * i + j], r[8 * i + 4 + j]);
+            t[8 * i + 4 + j] = _mm512_shuffle_f32x4::<0xDD>(r[8 * i + j], r[8 * i + 4 + j]);
+        }
+    }
+    for j in 0..8 {
+        r[j] = _mm512_shuffle_f32x4::<0x88>(t[j], t[8 + j]);
+        r[8 + j] = _mm512_shuffle_f32x4::<0xDD>(t[j], t[8 + j]);
+    }
+}
+
+/// [`row_strips_portable`] with AVX-512: the phase is read in 16 x 16 blocks and transposed in
+/// registers, `exp(i .)` by [`kernels::sincos_avx512`], the bins transposed back in registers.
+///
+/// # Safety
+/// The CPU supports AVX-512F, AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn row_strips_avx512(
+    o: &Odwfs,
+    st: &Strips,
+    rows: &RowStrips,
+    phase: &[f32],
+    ws: &mut OdwfsWorkspace,
+) {
+    use std::arch::x86_64::*;
+    const _: () = assert!(LANES == 16);
+    let (n, p) = (o.n, o.p);
+    assert!(phase.len() == n * n && ws.cols.len() >= st.nb * n && ws.strip_p.len() == p);
+    for ys in 0..n / LANES {
+        let y0 = ys * LANES;
+        let strip = &mut ws.strip_p;
+        let (lo, hi) = rows.span[ys];
+        strip[..lo].fill(Row::default());
+        strip[hi..p / 2].fill(Row::default());
+        // SAFETY: `tw_y[ys]` holds 16 values.
+        let twy = unsafe { _mm512_loadu_ps(rows.tw_y[ys].as_ptr()) };
+        for x0 in (lo..hi).step_by(LANES) {
+            // SAFETY: rows y0 .. y0 + 16 < n, columns x0 .. x0 + 16 <= n of `phase`
+            // (length n * n, checked above).
+            let mut v: [__m512; 16] = std::array::from_fn(|l| unsafe {
+                _mm512_loadu_ps(phase.as_ptr().add((y0 + l) * n + x0))
+            });
+            transpose16(&mut v);
+            for (k, vk) in v.iter().enumerate() {
+                let x = x0 + k;
+                // SAFETY: `amp_t[ys * n + x]` holds 16 values; `strip[x]` is a 64-byte
+                // aligned Row of 32 floats.
+                unsafe {
+                    let a = _mm512_loadu_ps(rows.amp_t[ys * n + x].as_ptr());
+                    let on = _mm512_cmp_ps_mask::<_CMP_NEQ_OQ>(a, _mm512_setzero_ps());
+                    let ph = _mm512_maskz_mov_ps(on, *vk);
+                    let arg = _mm512_add_ps(_mm512_add_ps(ph, _mm512_set1_ps(o.tw[x])), twy);
+                    let (sn, cs) = kernels::sincos_avx512(arg);
+                    let dst = (&mut strip[x]) as *mut Row as *mut f32;
+                    _mm512_store_ps(dst, _mm512_mul_ps(a, cs));
+                    _mm512_store_ps(dst.add(LANES), _mm512_mul_ps(a, sn));
+                }
+            }
+        }
+        st.col_p.process(strip, true);
+        for b in 0..st.nb {
+            // SAFETY: rows `slot(b * 16 + k) < p` of the strip, Rows of 32 aligned floats.
+            let load = |k: usize, off: usize| unsafe {
+                let r = &strip[st.col_p.slot(b * LANES + k)] as *const Row as *const f32;
+                _mm512_load_ps(r.add(off))
+            };
+            let mut re: [__m512; 16] = std::array::from_fn(|k| load(k, 0));
+            let mut im: [__m512; 16] = std::array::from_fn(|k| load(k, LANES));
+            transpose16(&mut re);
+            transpose16(&mut im);
+            for l in 0..LANES {
+                let d = (&mut ws.cols[b * n + y0 + l]) as *mut Row as *mut f32;
+                // SAFETY: an aligned Row of 32 floats.
+                unsafe {
+                    _mm512_store_ps(d, re[l]);
+                    _mm512_store_ps(d.add(LANES), im[l]);
+                }
+            }
+        }
     }
 }
 
@@ -1189,6 +1397,45 @@ mod tests {
                 }
                 if rms == 0.0 {
                     assert!((direct - 1.0).abs() < 1e-12);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn row_strip_kernels_are_bit_identical() {
+        // The AVX-512 row stage (register transposes, vector sincos) against the portable one,
+        // on a phase with values outside the pupil that must not matter (huge, but finite).
+        let cfg = SimConfig::default();
+        let n = cfg.pupil_pixels;
+        let amp = aperture(&cfg);
+        let wfs = Odwfs::new(&cfg, amp.clone()).unwrap();
+        let st = wfs.strips.as_ref().unwrap();
+        let rows = st.rows.as_ref().expect("row strips at paper size");
+        let phase: Vec<f32> = (0..n * n)
+            .map(|i| {
+                if amp[i] == 0.0 {
+                    3e37
+                } else {
+                    ((i * 7919 % 10007) as f32 / 10007.0 - 0.5) * 20.0
+                }
+            })
+            .collect();
+        let mut a = wfs.workspace();
+        row_strips_portable(&wfs, st, rows, &phase, &mut a);
+        assert!(a
+            .cols
+            .iter()
+            .all(|r| r.re.iter().chain(&r.im).all(|v| v.is_finite())));
+        #[cfg(target_arch = "x86_64")]
+        if kernels::has_avx512() {
+            let mut b = wfs.workspace();
+            // SAFETY: AVX-512F, AVX2 and FMA are available (checked just above).
+            unsafe { row_strips_avx512(&wfs, st, rows, &phase, &mut b) };
+            for (x, y) in a.cols.iter().zip(&b.cols) {
+                for l in 0..LANES {
+                    assert_eq!(x.re[l].to_bits(), y.re[l].to_bits());
+                    assert_eq!(x.im[l].to_bits(), y.im[l].to_bits());
                 }
             }
         }
