@@ -68,25 +68,26 @@ const DP3: f32 = 7.549_79e-8;
 
 /// sin and cos of `x` (radians), accurate to a few ulp for |x| < ~8000. Branch-free so that it
 /// vectorises inside loops.
+///
+/// Range reduction: `n = round(x 2 / pi)` by the `1.5 * 2^23` addition of [`rne_small`], whose
+/// sum also holds `n mod 4` in its low mantissa bits (the quadrant, read as integer bits: no
+/// float-to-int conversion, which LLVM scalarises for its saturating semantics); Cody-Waite
+/// reduction with pi/2 in three parts; minimax polynomials on [-pi/4, pi/4]; the quadrant swaps
+/// the two (a select) and flips their signs (an XOR of the sign bit).
 #[inline(always)]
 pub fn sincos(x: f32) -> (f32, f32) {
-    let n = (x * FRAC_2_PI).round_ties_even();
+    const MAGIC: f32 = 12_582_912.0;
+    let t = x * FRAC_2_PI + MAGIC;
+    let n = t - MAGIC;
+    let q = t.to_bits();
     let r = ((x - n * DP1) - n * DP2) - n * DP3;
     let z = r * r;
     let s = r + r * z * (-1.666_665_5e-1 + z * (8.332_161e-3 + z * -1.951_529_6e-4));
     let c = 1.0 - 0.5 * z + z * z * (4.166_664_6e-2 + z * (-1.388_731_6e-3 + z * 2.443_315_7e-5));
-    // Quadrant fix-up in float arithmetic (no selects, no float-to-int conversion, which LLVM
-    // scalarises for its saturating semantics), so that loops vectorise. `n` is a whole number;
-    // `m4 = n mod 4` in {0, 1, 2, 3}, as two's-complement bits for negative `n`.
-    let m4 = n - 4.0 * (n * 0.25).floor();
-    let half = (m4 * 0.5).floor();
-    let swap = m4 - 2.0 * half;
-    let ss = s + swap * (c - s);
-    let cc = c + swap * (s - c);
-    let hc = ((m4 + 1.0) * 0.5).floor();
-    let hc = hc - 2.0 * (hc * 0.5).floor();
-    let sin = ss * (1.0 - 2.0 * half);
-    let cos = cc * (1.0 - 2.0 * hc);
+    let swap = q & 1 != 0;
+    let (ss, cc) = if swap { (c, s) } else { (s, c) };
+    let sin = f32::from_bits(ss.to_bits() ^ ((q & 2) << 30));
+    let cos = f32::from_bits(cc.to_bits() ^ ((q.wrapping_add(1) & 2) << 30));
     (sin, cos)
 }
 
@@ -98,12 +99,12 @@ pub(crate) fn sincos_avx512(
     x: std::arch::x86_64::__m512,
 ) -> (std::arch::x86_64::__m512, std::arch::x86_64::__m512) {
     use std::arch::x86_64::*;
-    const NEAREST: i32 = _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC;
-    const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
+    const MAGIC: f32 = 12_582_912.0;
     let k = _mm512_set1_ps;
     let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
-    let floor = |v| _mm512_roundscale_ps::<FLOOR>(v);
-    let n = _mm512_roundscale_ps::<NEAREST>(mul(x, k(FRAC_2_PI)));
+    let t = add(mul(x, k(FRAC_2_PI)), k(MAGIC));
+    let n = sub(t, k(MAGIC));
+    let q = _mm512_castps_si512(t);
     let r = sub(sub(sub(x, mul(n, k(DP1))), mul(n, k(DP2))), mul(n, k(DP3)));
     let z = mul(r, r);
     let ps = add(
@@ -116,16 +117,16 @@ pub(crate) fn sincos_avx512(
         mul(z, add(k(-1.388_731_6e-3), mul(z, k(2.443_315_7e-5)))),
     );
     let c = add(sub(k(1.0), mul(k(0.5), z)), mul(mul(z, z), pc));
-    let m4 = sub(n, mul(k(4.0), floor(mul(n, k(0.25)))));
-    let half = floor(mul(m4, k(0.5)));
-    let swap = sub(m4, mul(k(2.0), half));
-    let ss = add(s, mul(swap, sub(c, s)));
-    let cc = add(c, mul(swap, sub(s, c)));
-    let hc = floor(mul(add(m4, k(1.0)), k(0.5)));
-    let hc = sub(hc, mul(k(2.0), floor(mul(hc, k(0.5)))));
-    let sin = mul(ss, sub(k(1.0), mul(k(2.0), half)));
-    let cos = mul(cc, sub(k(1.0), mul(k(2.0), hc)));
-    (sin, cos)
+    let one = _mm512_set1_epi32(1);
+    let two = _mm512_set1_epi32(2);
+    let swap = _mm512_test_epi32_mask(q, one);
+    let ss = _mm512_mask_blend_ps(swap, s, c);
+    let cc = _mm512_mask_blend_ps(swap, c, s);
+    let sgn_s = _mm512_slli_epi32::<30>(_mm512_and_si512(q, two));
+    let sgn_c = _mm512_slli_epi32::<30>(_mm512_and_si512(_mm512_add_epi32(q, one), two));
+    let flip =
+        |v: __m512, m: __m512i| _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(v), m));
+    (flip(ss, sgn_s), flip(cc, sgn_c))
 }
 
 dispatched! {
@@ -230,6 +231,50 @@ mod tests {
             x += 0.0137;
         }
         assert!(worst < 2e-6, "worst abs error {worst}");
+    }
+
+    #[test]
+    fn sincos_vector_kernel_is_bit_identical() {
+        let mut xs: Vec<f32> = (0..20_000)
+            .map(|i| ((i as f32) * 0.618_034).sin() * 10f32.powi(i % 6 - 2))
+            .collect();
+        xs.extend([
+            0.0,
+            -0.0,
+            1e30,
+            -3e37,
+            f32::NAN,
+            f32::INFINITY,
+            8000.0,
+            -8000.5,
+        ]);
+        xs.resize(xs.len().next_multiple_of(16), 0.25);
+        #[cfg(target_arch = "x86_64")]
+        if has_avx512() {
+            use std::arch::x86_64::*;
+            for c in xs.chunks_exact(16) {
+                // SAFETY: AVX-512F is available (checked above); `c` holds 16 values.
+                let (s, co) = unsafe { sincos_avx512(_mm512_loadu_ps(c.as_ptr())) };
+                let (mut sv, mut cv) = ([0f32; 16], [0f32; 16]);
+                // SAFETY: as above; 16 values each.
+                unsafe {
+                    _mm512_storeu_ps(sv.as_mut_ptr(), s);
+                    _mm512_storeu_ps(cv.as_mut_ptr(), co);
+                }
+                for l in 0..16 {
+                    let (a, b) = sincos(c[l]);
+                    assert_eq!(a.to_bits(), sv[l].to_bits(), "sin {}", c[l]);
+                    assert_eq!(b.to_bits(), cv[l].to_bits(), "cos {}", c[l]);
+                }
+            }
+        }
+        // Quadrants and signs at the multiples of pi/4.
+        for k in -16i32..16 {
+            let x = k as f32 * std::f32::consts::FRAC_PI_4;
+            let (s, c) = sincos(x);
+            assert!((s as f64 - (x as f64).sin()).abs() < 1e-6, "sin {x}");
+            assert!((c as f64 - (x as f64).cos()).abs() < 1e-6, "cos {x}");
+        }
     }
 
     #[test]
