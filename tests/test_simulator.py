@@ -125,6 +125,15 @@ def test_bad_input_raises_value_error(small, call):
         call(small)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_phase_is_refused_by_name(small, bad):
+    ph = np.zeros((64, 64))
+    ph[3, 7] = bad
+    for call in (small.measure_phase, small.pupil_images):
+        with pytest.raises(ValueError, match="phase"):
+            call(ph)
+
+
 def test_error_messages_name_the_problem(small):
     with pytest.raises(ValueError, match=r"shape \(64, 64\)"):
         small.pupil_images(np.zeros((10, 10)))

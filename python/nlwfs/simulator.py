@@ -13,14 +13,18 @@ from .config import Config
 __all__ = ["Simulator"]
 
 
-def _as_f32(x: ArrayLike, name: str, shape: tuple[int, ...]) -> NDArray[np.float32]:
+def _as_f32(
+    x: ArrayLike, name: str, shape: tuple[int, ...], check_finite: bool = True
+) -> NDArray[np.float32]:
+    """``x`` as a C-contiguous float32 array of ``shape``; ``check_finite=False`` where the Rust
+    call checks it anyway (and raises ``ValueError`` naming the input)."""
     a = np.asarray(x)
     if a.dtype.kind not in "fiu":
         raise ValueError(f"`{name}` must be a real numeric array, got dtype {a.dtype}")
     if a.shape != shape:
         raise ValueError(f"`{name}` must have shape {shape}, got {a.shape}")
     a = np.ascontiguousarray(a, dtype=np.float32)
-    if not np.all(np.isfinite(a)):
+    if check_finite and not np.all(np.isfinite(a)):
         raise ValueError(f"`{name}` contains NaN or infinite values")
     return a
 
@@ -82,7 +86,7 @@ class Simulator:
     def pupil_images(self, phase: ArrayLike) -> NDArray[np.float64]:
         """The four pupil images (x+, x-, y+, y-), ``(4, m, m)`` float64, as fractions of the
         input light, for a pupil ``phase`` ``(n, n)`` (rad). Noiseless."""
-        p = _as_f32(phase, "phase", self._phase_shape)
+        p = _as_f32(phase, "phase", self._phase_shape, check_finite=False)
         return self._sim.pupil_images(p)
 
     def measure_phase(
@@ -93,7 +97,7 @@ class Simulator:
         ``photons=None`` is noiseless; otherwise Poisson noise for ``photons`` per frame (the
         expected total over the four images, of which the valid pixels are read out) from the
         stream ``seed`` (``None``: fresh entropy, not reproducible)."""
-        p = _as_f32(phase, "phase", self._phase_shape)
+        p = _as_f32(phase, "phase", self._phase_shape, check_finite=False)
         return self._sim.measure_phase(p, _photons(photons), _seed(seed))
 
     def measure(

@@ -69,7 +69,7 @@ const DP3: f32 = 7.549_79e-8;
 /// sin and cos of `x` (radians), accurate to a few ulp for |x| < ~8000. Branch-free so that it
 /// vectorises inside loops.
 ///
-/// Range reduction: `n = round(x 2 / pi)` by the `1.5 * 2^23` addition of [`rne_small`], whose
+/// Range reduction: `n = round(x 2 / pi)` by the `1.5 * 2^23` addition of `rne_small`, whose
 /// sum also holds `n mod 4` in its low mantissa bits (the quadrant, read as integer bits: no
 /// float-to-int conversion, which LLVM scalarises for its saturating semantics); Cody-Waite
 /// reduction with pi/2 in three parts; minimax polynomials on [-pi/4, pi/4]; the quadrant swaps

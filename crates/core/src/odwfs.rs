@@ -32,11 +32,17 @@
 //! y). All buffers live in an [`OdwfsWorkspace`] allocated once.
 //!
 //! Two implementations of the same transforms: when `P` and `Q` are powers of two and `n_out`
-//! a multiple of 8 (both presets), every transform along a column runs on strips of 8 columns
-//! at once ([`crate::strip_fft`]) and the rows through rustfft, so that no array is ever
-//! transposed (`images_strips`); otherwise the general path transposes between rustfft passes.
-//! They agree to float rounding (tested); the strip path is about 1.4-1.5x faster at paper size
-//! (`cargo test -p nlwfs-core --release odwfs_paths_timing -- --ignored --nocapture`).
+//! a multiple of 16 (both presets), the strip path (`images_strips`) runs the transforms on
+//! strips of 16 columns at once ([`crate::strip_fft`], 2-2.6x rustfft per transform at 128 and
+//! 512 with AVX-512): the row transforms on strips of 16 pupil rows (the phase read in 16 x 16
+//! blocks and transposed in registers, `exp(i phase)` computed in that layout, the needed bins
+//! transposed back), the column transforms on strips of 16 focal columns, and the short
+//! focal-to-pupil transforms partly on strips, partly by rustfft. Otherwise the general path
+//! transposes between rustfft passes. They agree to float rounding (tested); the strip path
+//! took about half the general path's time at paper size
+//! (`cargo test -p nlwfs-core --release --lib odwfs_paths_timing -- --ignored --nocapture`:
+//! 445 vs 899 us, 2-core Sapphire Rapids VM, 2026-12-14, a busy period), and about 0.67-0.73x
+//! the strip path of nlwfs 0.4.0 side by side (`--example sensor_frames`, the same machine).
 
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
