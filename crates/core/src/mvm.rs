@@ -43,6 +43,7 @@
 mod calibrate;
 mod factored;
 mod kernels;
+mod symmetric;
 mod worker;
 
 pub use calibrate::{

@@ -6,13 +6,14 @@
 //! keeps, per actuator `j`, the 16-element chunks of column `j` of `A` (measurements in the
 //! order `order`, see below) that hold an entry above `threshold * max_i |A_ij|`, as int16
 //! with one fp32 scale per actuator, plus a chunk index (u16). `y = A^T s` is then a sparse
-//! dot product per actuator, and `out = G^-1 y` is a dense [`FastMvm`] (`n_act x n_act`), in
-//! fp32 by default: `G^-1 y` cancels strongly (the poorly sensed modes dominate `G^-1`, the
+//! dot product per actuator, and `out = G^-1 y` is a symmetric product that reads the upper
+//! triangle of `G^-1` once (`mvm/symmetric.rs`: 1.45 MB instead of 2.9 MB at paper size), in
+//! fp32 by default (other precisions: a dense [`FastMvm`]): `G^-1 y` cancels strongly (the poorly sensed modes dominate `G^-1`, the
 //! well sensed ones dominate `y`), and int16 `G^-1` costs 5.6e-3 relative error at paper size.
 //!
 //! Paper size (848 x 6456, beta = 1/3, alpha = 0.55, `threshold = 1e-4`, y map column-major):
-//! 36 % of `A` is stored (146 chunks per actuator), 4.2 MB with the indices plus 2.9 MB of
-//! fp32 `G^-1`, against 11 MB for the dense int16 `R`; the result is within 5.3e-4 relative
+//! 36 % of `A` is stored (146 chunks per actuator), 4.2 MB with the indices plus 1.45 MB of
+//! fp32 `G^-1` (its upper triangle), against 11 MB for the dense int16 `R`; the result is within 5.3e-4 relative
 //! RMS of the fp32 `R s` on noisy frames of 0.05 .. 1 rad RMS (the reduced-precision budget is
 //! 1e-3; test `factored_matches_dense_paper_size`, numbers from `examples/mvm_factored.rs`).
 //!
@@ -27,11 +28,12 @@
 //! (counted within the actuator) is accumulated into accumulator `k mod 4` of 16 fp32 lanes,
 //! lane `l` with `fma(w_l, x_l, acc_l)`; the four accumulators are summed as
 //! `(a0 + a1) + (a2 + a3)`, then the 16 lanes by the halving tree 8, 4, 2, 1, then multiplied
-//! by the actuator's scale. `G^-1 y` follows [`FastMvm`]'s canonical order.
+//! by the actuator's scale. `G^-1 y` follows the symmetric kernel's order (or [`FastMvm`]'s).
 
 #[cfg(target_arch = "x86_64")]
 use super::kernels::reduce8_avx as reduce8;
 use super::kernels::{tree16, FastMvm, FastMvmOptions, Isa, Precision};
+use super::symmetric::{SymMatrix, SymScratch};
 use crate::error::{Error, Result};
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -85,6 +87,8 @@ struct Scratch {
     sp: Vec<FLine>,
     /// `A^T s` (`n_act`).
     y: Vec<f32>,
+    /// Buffers of the symmetric `G^-1` (fp32).
+    sym: Option<SymScratch>,
 }
 
 /// The immutable parts, shared by the clones of one applier.
@@ -109,9 +113,25 @@ struct Data {
 /// Pre-allocated real-time applier of `out = G^-1 (A^T s)` (see the module docs).
 pub struct FactoredMvm {
     data: Arc<Data>,
-    ginv: FastMvm,
+    ginv: Ginv,
     busy: AtomicBool,
     scratch: UnsafeCell<Scratch>,
+}
+
+/// The applier of `G^-1`: fp32 as a packed symmetric matrix (half the bytes of the dense
+/// one), other precisions as a dense [`FastMvm`].
+enum Ginv {
+    Sym(SymMatrix),
+    Dense(FastMvm),
+}
+
+impl Ginv {
+    fn weight_bytes(&self) -> usize {
+        match self {
+            Ginv::Sym(m) => m.weight_bytes(),
+            Ginv::Dense(f) => f.weight_bytes(),
+        }
+    }
 }
 
 // SAFETY: `scratch` is only accessed by the holder of `busy` (see `apply`).
@@ -256,20 +276,29 @@ impl FactoredMvm {
     }
 
     fn from_data(data: Arc<Data>) -> Result<Self> {
-        let ginv = FastMvm::new(
-            &data.ginv,
-            data.n_act,
-            data.n_act,
-            FastMvmOptions {
-                precision: data.ginv_precision,
-                threads: 1,
-                isa: Some(data.isa),
-                ..FastMvmOptions::default()
-            },
-        )?;
+        let ginv = if data.ginv_precision == Precision::F32 {
+            Ginv::Sym(SymMatrix::new(&data.ginv, data.n_act)?)
+        } else {
+            Ginv::Dense(FastMvm::new(
+                &data.ginv,
+                data.n_act,
+                data.n_act,
+                FastMvmOptions {
+                    precision: data.ginv_precision,
+                    threads: 1,
+                    isa: Some(data.isa),
+                    ..FastMvmOptions::default()
+                },
+            )?)
+        };
+        let sym = match &ginv {
+            Ginv::Sym(m) => Some(m.scratch()),
+            Ginv::Dense(_) => None,
+        };
         let scratch = Scratch {
             sp: vec![FLine([0.0; 16]); data.n_meas.div_ceil(CH)],
             y: vec![0.0; data.n_act],
+            sym,
         };
         Ok(FactoredMvm {
             data,
@@ -316,7 +345,15 @@ impl FactoredMvm {
             *d = s[k as usize];
         }
         self.sparse_dots(sp, &mut sc.y);
-        let r = self.ginv.apply(&sc.y, out);
+        let r = match &self.ginv {
+            Ginv::Sym(m) => {
+                debug_assert_eq!(m.n(), self.data.n_act);
+                let sym = sc.sym.as_mut().expect("symmetric scratch");
+                m.apply(&sc.y, out, sym);
+                Ok(())
+            }
+            Ginv::Dense(f) => f.apply(&sc.y, out),
+        };
         self.busy.store(false, Ordering::Release);
         r
     }
