@@ -104,7 +104,7 @@ class Mvm:
         """Load a saved MVM. With ``config``, a file calibrated for another system is refused
         (``ValueError`` naming the differing fields). ``precision``: 'fp32', 'int16' (within
         ~1e-4 of fp32), 'int16-factored' (``G^-1 (A^T s)`` with ``G = A^T A + alpha I``: the
-        sparse part of ``A`` in int16 and ``G^-1`` in fp32, 7 MB instead of 11 MB streamed per
+        sparse part of ``A`` in int16 and ``G^-1`` in fp32, 5.7 MB instead of 11 MB streamed per
         frame at paper size, within 5e-4 .. 9e-4 of fp32 (``examples/mvm_factored.rs``,
         ``benchmarks/mvm_apply.py``); one thread; the fastest accurate choice for
         closed-loop runs) or 'int8' (~5 % error); ``threads``: 1 or 2 (a persistent worker

@@ -40,7 +40,7 @@
 //! with the same weights for every pixel; the coarse level is sampled at the pupil columns on
 //! the few coarse rows concerned, then combined with 4 taps per pixel. Creation draws two
 //! normals per mode (Box-Muller, vectorised), evaluates the spectrum a row at a time in a
-//! vector kernel and costs two inverse FFTs, rows by rustfft and columns on strips of 8
+//! vector kernel and costs two inverse FFTs, rows by rustfft and columns on strips of 16
 //! neighbouring columns (no transposes): 130-140 ms at `N = 256` on one core
 //! (`--example atm_create`, 2-core Sapphire Rapids VM, 2026-12-13; 320-450 ms before, with a
 //! per-mode `powf` and ziggurat normals); `step` + `phase_into` cost about 16 multiply-adds per pupil
