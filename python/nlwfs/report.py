@@ -635,16 +635,9 @@ def _markdown(
         f"{plan.batch_size}, eps {plan.eps:g}{', bf16 autocast' if plan.bf16 else ', fp32'} |"
     )
     precs = sorted({str(r["mvm_precision"]) for r in t2 if r.get("mvm_precision")})
-    prec_s = (
-        f"; MVM applied in {', '.join(precs)}"
-        + (
-            " (the fp32 Strehl within 0.01 percentage points: `benchmarks/loop_precision.py`)"
-            if precs == ["int16-factored"]
-            else ""
-        )
-        if precs
-        else ""
-    )
+    prec_s = f"; MVM applied in {', '.join(precs)}" if precs else ""
+    if precs == ["int16-factored"]:
+        prec_s += " (the fp32 Strehl within 0.01 percentage points: `benchmarks/loop_precision.py`)"
     add(
         f"| closed loop | {plan.runs} runs x {plan.iterations} iterations, statistic over the "
         f"last {plan.last}; seed {plan.loop_seed} (alpha scan: {plan.scan_runs} runs, seed "

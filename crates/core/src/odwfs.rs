@@ -388,8 +388,13 @@ impl Odwfs {
             ),
             None => Default::default(),
         };
-        // The strip path transforms one row at a time in the first row of `rows`.
-        let nrows = if general { self.active_rows.len() } else { 1 };
+        // Without row strips, the strip path transforms one row at a time in the first row
+        // of `rows`.
+        let nrows = match &self.strips {
+            _ if general => self.active_rows.len(),
+            Some(st) if st.rows.is_some() => 0,
+            _ => 1,
+        };
         let g = |len: usize| if general { vec![z; len] } else { Vec::new() };
         OdwfsWorkspace {
             strip_p: sp,
@@ -473,22 +478,34 @@ impl Odwfs {
     /// `exp(i phase)` on the aperture and the length-`P` transform of every active row, into
     /// `ws.rows` (`[active row][row_stride]`, the first `P` of each row used).
     fn row_transforms(&self, phase: &[f32], ws: &mut OdwfsWorkspace) {
-        let (n, p, rs) = (self.n, self.p, self.row_stride());
-        for (ri, &y) in self.active_rows.iter().enumerate() {
+        let (p, rs) = (self.p, self.row_stride());
+        for ri in 0..self.active_rows.len() {
             let row = &mut ws.rows[ri * rs..ri * rs + p];
-            // exp(i phase) on the aperture's span only; zero elsewhere and in the padding.
-            let (a, b) = self.spans[ri];
-            row[..a].fill(Complex32::default());
-            kernels::cis_row(
-                &phase[y * n + a..y * n + b],
-                &self.tw[a..b],
-                self.tw[y],
-                &self.amp[y * n + a..y * n + b],
-                &mut row[a..b],
-            );
-            row[b..].fill(Complex32::default());
-            self.fft_p.process_with_scratch(row, &mut ws.scratch);
+            self.transform_row(ri, phase, row, &mut ws.scratch);
         }
+    }
+
+    /// `exp(i phase)` of active row `ri` on the aperture's span (zero elsewhere and in the
+    /// padding) and its length-`P` transform, into `row` (`P` values).
+    fn transform_row(
+        &self,
+        ri: usize,
+        phase: &[f32],
+        row: &mut [Complex32],
+        scratch: &mut [Complex32],
+    ) {
+        let (n, y) = (self.n, self.active_rows[ri]);
+        let (a, b) = self.spans[ri];
+        row[..a].fill(Complex32::default());
+        kernels::cis_row(
+            &phase[y * n + a..y * n + b],
+            &self.tw[a..b],
+            self.tw[y],
+            &self.amp[y * n + a..y * n + b],
+            &mut row[a..b],
+        );
+        row[b..].fill(Complex32::default());
+        self.fft_p.process_with_scratch(row, scratch);
     }
 
     /// Strip path: `exp(i phase)` and the length-`P` transform of every pupil row, its first
@@ -505,21 +522,10 @@ impl Odwfs {
             row_strips_portable(self, st, rows, phase, ws);
             return;
         }
-        let (n, p) = (self.n, self.p);
-        let nr = st.nr;
-        for (ri, &y) in self.active_rows.iter().enumerate() {
+        let (p, nr) = (self.p, st.nr);
+        for ri in 0..self.active_rows.len() {
             let row = &mut ws.rows[..p];
-            let (a, b) = self.spans[ri];
-            row[..a].fill(Complex32::default());
-            kernels::cis_row(
-                &phase[y * n + a..y * n + b],
-                &self.tw[a..b],
-                self.tw[y],
-                &self.amp[y * n + a..y * n + b],
-                &mut row[a..b],
-            );
-            row[b..].fill(Complex32::default());
-            self.fft_p.process_with_scratch(row, &mut ws.scratch);
+            self.transform_row(ri, phase, row, &mut ws.scratch);
             for bi in 0..st.nb {
                 let u0 = bi * LANES;
                 ws.cols[bi * nr + ri] = load_row(&row[u0..(u0 + LANES).min(p)]);

@@ -393,17 +393,21 @@ mod avx512 {
         }
     }
 
+    /// Lane-wise `f` on the real and on the imaginary parts.
+    #[inline(always)]
+    fn zip(a: V, b: V, f: impl Fn(__m512, __m512) -> __m512) -> V {
+        V {
+            re: f(a.re, b.re),
+            im: f(a.im, b.im),
+        }
+    }
+
     /// # Safety
     /// AVX-512F is enabled in the caller.
     #[inline(always)]
     unsafe fn add(a: V, b: V) -> V {
         // SAFETY: see the function's contract.
-        unsafe {
-            V {
-                re: _mm512_add_ps(a.re, b.re),
-                im: _mm512_add_ps(a.im, b.im),
-            }
-        }
+        zip(a, b, |x, y| unsafe { _mm512_add_ps(x, y) })
     }
 
     /// # Safety
@@ -411,12 +415,7 @@ mod avx512 {
     #[inline(always)]
     unsafe fn sub(a: V, b: V) -> V {
         // SAFETY: see the function's contract.
-        unsafe {
-            V {
-                re: _mm512_sub_ps(a.re, b.re),
-                im: _mm512_sub_ps(a.im, b.im),
-            }
-        }
+        zip(a, b, |x, y| unsafe { _mm512_sub_ps(x, y) })
     }
 
     /// As the portable `cmul`.
@@ -538,20 +537,20 @@ macro_rules! strip_kernel {
             }
         }
 
-        /// All passes of a transform of length `data.len()` (a power of two >= 2) with the
-        /// twiddle table `tw` from its own length on, no zero rows.
+        /// The passes of block sizes `s0, s0 / 4, ...` (then radix 2 if one is left) over the
+        /// blocks of `data` (a multiple of `s0`), with the twiddle table `tw` from block size
+        /// `s0` on, no zero rows.
         ///
         /// # Safety
         /// The ISA is enabled in the caller.
         #[inline(always)]
-        unsafe fn rest(data: &mut [Row], tw: &[[f32; 6]], inverse: bool) {
-            let n = data.len();
-            let mut s = n;
+        unsafe fn rest(data: &mut [Row], s0: usize, tw: &[[f32; 6]], inverse: bool) {
+            let mut s = s0;
             let mut off = 0;
             while s >= 4 {
                 let q = s / 4;
                 let tws = &tw[off..off + q];
-                // SAFETY: the ISA is enabled (contract); `s` divides `n`.
+                // SAFETY: the ISA is enabled (contract); `s` divides `data.len()`.
                 unsafe {
                     if inverse {
                         fused_pass::<true, false>(data, s, tws)
@@ -587,61 +586,38 @@ macro_rules! strip_kernel {
             upper_zero: bool,
         ) {
             let n = data.len();
-            // Long strips (from 256 rows, 64 KiB and more at 16 lanes): the first pass over
-            // the whole strip, then the blocks of `n / 4` rows one at a time through all later
-            // passes (they stay in L1). The same operations per element as pass by pass.
-            if n >= super::DEPTH_FIRST_MIN {
-                let q = n / 4;
-                // SAFETY: the ISA is enabled here; `n` is a multiple of itself.
+            if n == 2 {
+                let p = data.as_mut_ptr();
+                // SAFETY: rows 0 and 1; the ISA is enabled here.
                 unsafe {
-                    match (inverse, upper_zero) {
-                        (false, false) => fused_pass::<false, false>(data, n, &tw[..q]),
-                        (false, true) => fused_pass::<false, true>(data, n, &tw[..q]),
-                        (true, false) => fused_pass::<true, false>(data, n, &tw[..q]),
-                        (true, true) => fused_pass::<true, true>(data, n, &tw[..q]),
-                    }
-                }
-                if q >= 2 {
-                    for blk in data.chunks_exact_mut(q) {
-                        // SAFETY: as above; `blk` has `q` rows, a power of two >= 2.
-                        unsafe { rest(blk, &tw[q..], inverse) };
+                    if upper_zero {
+                        store(p.add(1), load(p));
+                    } else {
+                        rest(data, 2, tw, inverse);
                     }
                 }
                 return;
             }
-            let mut s = n;
-            let mut off = 0;
-            let mut first = true;
-            while s >= 4 {
-                let q = s / 4;
-                let tws = &tw[off..off + q];
-                // SAFETY: the ISA is enabled here; `s` divides `n`.
-                unsafe {
-                    match (inverse, first && upper_zero) {
-                        (false, false) => fused_pass::<false, false>(data, s, tws),
-                        (false, true) => fused_pass::<false, true>(data, s, tws),
-                        (true, false) => fused_pass::<true, false>(data, s, tws),
-                        (true, true) => fused_pass::<true, true>(data, s, tws),
-                    }
+            // The first pass over the whole strip (where the zero rows are known), then the
+            // later ones: pass by pass, or for long strips (from 256 rows, 64 KiB and more at
+            // 16 lanes) on the blocks of `n / 4` rows one at a time, so that they stay in L1.
+            // The same operations per element either way.
+            let q = n / 4;
+            // SAFETY: the ISA is enabled here; `n` is a multiple of itself, and the later
+            // passes run on blocks that are multiples of `q`.
+            unsafe {
+                match (inverse, upper_zero) {
+                    (false, false) => fused_pass::<false, false>(data, n, &tw[..q]),
+                    (false, true) => fused_pass::<false, true>(data, n, &tw[..q]),
+                    (true, false) => fused_pass::<true, false>(data, n, &tw[..q]),
+                    (true, true) => fused_pass::<true, true>(data, n, &tw[..q]),
                 }
-                off += q;
-                s = q;
-                first = false;
-            }
-            if s == 2 {
-                for pair in data.chunks_exact_mut(2) {
-                    let p = pair.as_mut_ptr();
-                    // SAFETY: rows 0 and 1 of the pair; the ISA is enabled here.
-                    unsafe {
-                        let x0 = load(p);
-                        if first && upper_zero {
-                            store(p.add(1), x0);
-                        } else {
-                            let x1 = load(p.add(1));
-                            store(p, add(x0, x1));
-                            store(p.add(1), sub(x0, x1));
-                        }
+                if n >= super::DEPTH_FIRST_MIN {
+                    for blk in data.chunks_exact_mut(q) {
+                        rest(blk, q, &tw[q..], inverse);
                     }
+                } else {
+                    rest(data, q, &tw[q..], inverse);
                 }
             }
         }
