@@ -637,7 +637,7 @@ def _markdown(
     precs = sorted({str(r["mvm_precision"]) for r in t2 if r.get("mvm_precision")})
     prec_s = f"; MVM applied in {', '.join(precs)}" if precs else ""
     if precs == ["int16-factored"]:
-        prec_s += " (the fp32 Strehl within 0.01 percentage points: `benchmarks/loop_precision.py`)"
+        prec_s += " (compared with fp32 run by run in `benchmarks/loop_precision.py`)"
     add(
         f"| closed loop | {plan.runs} runs x {plan.iterations} iterations, statistic over the "
         f"last {plan.last}; seed {plan.loop_seed} (alpha scan: {plan.scan_runs} runs, seed "

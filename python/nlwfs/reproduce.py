@@ -557,9 +557,9 @@ def cnn_backend() -> str:
 _REC_CACHE: dict[str, Any] = {}
 
 #: The precision at which the closed-loop tasks apply every MVM (alone and in CNN+MVM), unless a
-#: spec names its own ``"precision"``: ``int16-factored`` gives the fp32 Strehl (paired runs in
-#: ``benchmarks/loop_precision.py`` differ by 0.01 percentage points) at about 1.7x the speed of
-#: the fp32 MVM per call.
+#: spec names its own ``"precision"``: ``int16-factored`` gives the fp32 Strehl in paired runs
+#: (``benchmarks/loop_precision.py``, ``benchmarks/results/loop_precision_2026-12-13.txt``) and
+#: is the fastest MVM per call (``examples/mvm_factored.rs``).
 LOOP_MVM_PRECISION = "int16-factored"
 
 
