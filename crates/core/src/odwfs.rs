@@ -47,7 +47,7 @@
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
 use crate::kernels;
-use crate::strip_fft::{Row, StripFft, LANES};
+use crate::strip_fft::{Prune, Row, StripFft, LANES};
 use rustfft::num_complex::Complex32;
 use rustfft::{Fft, FftPlanner};
 use std::f64::consts::{PI, TAU};
@@ -108,6 +108,13 @@ struct Strips {
     w_lane: Vec<Row>,
     /// `T+`, `T-` padded with zeros to `nb * LANES`.
     t_pad: [Vec<f32>; 2],
+    /// What the column transforms of length `P` skip: the zero padding (`P >= 2n`), and the
+    /// bins from `P/2` when the `M` focal rows lie below.
+    prune_p: Prune,
+    /// The same for the row transforms ([`RowStrips`]: upper half zero; `nb * LANES` bins).
+    prune_rows: Prune,
+    /// The transforms of length `Q`: the bins from `Q/2` when the `n_out` outputs lie below.
+    prune_q: Prune,
     /// Rows of `ws.cols` per strip: `n` with [`RowStrips`] (every pupil row), else the active
     /// rows.
     nr: usize,
@@ -311,6 +318,18 @@ impl Odwfs {
                     v
                 };
                 Strips {
+                    prune_p: Prune {
+                        upper_zero: p >= 2 * n,
+                        lower_half_out: 2 * m <= p,
+                    },
+                    prune_rows: Prune {
+                        upper_zero: true,
+                        lower_half_out: 2 * nb * LANES <= p,
+                    },
+                    prune_q: Prune {
+                        upper_zero: false,
+                        lower_half_out: 2 * n_out <= q_out,
+                    },
                     col_p: StripFft::new(p, false),
                     col_q: StripFft::new(q_out, true),
                     nb,
@@ -698,15 +717,20 @@ impl Odwfs {
         }
         for b in 0..nb {
             let cols = &ws.cols[b * nr..(b + 1) * nr];
-            for (y, dst) in ws.strip_p[..half].iter_mut().enumerate() {
-                let ri = if y < n { st.row_of[y] } else { u32::MAX };
-                *dst = if ri == u32::MAX {
-                    Row::default()
-                } else {
-                    cols[ri as usize]
-                };
+            if nr == half {
+                // Every row, in order, and nothing else: the transform reads them in place.
+                st.col_p.transform(Some(cols), &mut ws.strip_p, st.prune_p);
+            } else {
+                for (y, dst) in ws.strip_p[..half].iter_mut().enumerate() {
+                    let ri = if y < n { st.row_of[y] } else { u32::MAX };
+                    *dst = if ri == u32::MAX {
+                        Row::default()
+                    } else {
+                        cols[ri as usize]
+                    };
+                }
+                st.col_p.transform(None, &mut ws.strip_p, st.prune_p);
             }
-            st.col_p.process(&mut ws.strip_p, upper_zero);
             // The focal rows v of this strip, with their twiddles, folded at once for both
             // beams: modulo Q along v (x beam, this strip's lanes u) into `strip_q`, and
             // modulo Q along u (y beam: lanes u land in chunk `b mod Q/LANES` of row v) into
@@ -735,7 +759,7 @@ impl Odwfs {
                 ws.on_axis = abs2_f64(Complex32::new(r.re[l], r.im[l]));
             }
             // x beam, v transform: keep the n_out rows Y.
-            st.col_q.process(&mut ws.strip_q, false);
+            st.col_q.transform(None, &mut ws.strip_q, st.prune_q);
             for (yo, dst) in ws.gx[b * no..(b + 1) * no].iter_mut().enumerate() {
                 *dst = ws.strip_q[st.col_q.slot(yo)];
             }
@@ -783,7 +807,7 @@ impl Odwfs {
                     }
                     *dst = acc;
                 }
-                st.col_q.process(&mut ws.strip_q, false);
+                st.col_q.transform(None, &mut ws.strip_q, st.prune_q);
                 for yo in 0..no {
                     let r = &ws.strip_q[st.col_q.slot(yo)];
                     let o = &mut img[yo * no + xb * LANES..yo * no + (xb + 1) * LANES];
@@ -858,7 +882,7 @@ fn row_strips_portable(
                 dst.im[l] = a[l] * sn;
             }
         }
-        st.col_p.process(strip, true);
+        st.col_p.transform(None, strip, st.prune_rows);
         for b in 0..st.nb {
             for k in 0..LANES {
                 let r = strip[st.col_p.slot(b * LANES + k)];
@@ -952,7 +976,7 @@ unsafe fn row_strips_avx512(
                 }
             }
         }
-        st.col_p.process(strip, true);
+        st.col_p.transform(None, strip, st.prune_rows);
         for b in 0..st.nb {
             // SAFETY: rows `slot(b * 16 + k) < p` of the strip, Rows of 32 aligned floats.
             let load = |k: usize, off: usize| unsafe {

@@ -105,21 +105,59 @@ impl StripFft {
     /// # Panics
     /// If `data.len() != n`.
     pub fn process(&self, data: &mut [Row], upper_zero: bool) {
+        let prune = Prune {
+            upper_zero,
+            lower_half_out: false,
+        };
+        self.transform(None, data, prune);
+    }
+
+    /// The transform of [`StripFft::process`], read from `src` (`None`: `data` itself) and
+    /// written to `data` (`n` rows), pruned as `prune` says. `src` holds the `n` input rows, or
+    /// with `prune.upper_zero` only the `n / 2` nonzero ones; the vector kernels' first pass
+    /// reads it directly (no copy). The bins computed have the same bits as without pruning.
+    ///
+    /// # Panics
+    /// If `data.len() != n` or `src` has the wrong length.
+    pub fn transform(&self, src: Option<&[Row]>, data: &mut [Row], prune: Prune) {
         assert_eq!(data.len(), self.n, "strip length");
+        let len = if prune.upper_zero { self.n / 2 } else { self.n };
+        if let Some(src) = src {
+            assert_eq!(src.len(), len, "strip source length");
+        }
+        let (tw, inv, zero, half) = (
+            &self.tw,
+            self.inverse,
+            prune.upper_zero,
+            prune.lower_half_out,
+        );
         #[cfg(target_arch = "x86_64")]
         if crate::kernels::has_avx512() {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            unsafe { avx512::strip_fft(data, &self.tw, self.inverse, upper_zero) };
+            // SAFETY: the CPU supports AVX-512F (checked just above); lengths checked.
+            unsafe { avx512::strip_fft(src, data, tw, inv, zero, half) };
             return;
         }
         #[cfg(target_arch = "x86_64")]
         if crate::kernels::has_avx2_fma() {
-            // SAFETY: the CPU supports AVX (checked just above).
-            unsafe { avx::strip_fft(data, &self.tw, self.inverse, upper_zero) };
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above); lengths checked.
+            unsafe { avx::strip_fft(src, data, tw, inv, zero, half) };
             return;
         }
-        strip_fft(data, &self.tw, self.inverse, upper_zero);
+        if let Some(src) = src {
+            data[..len].copy_from_slice(src);
+        }
+        strip_fft(data, tw, inv, zero, half);
     }
+}
+
+/// What a [`StripFft::transform`] may skip.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Prune {
+    /// The input rows `n/2 ..` are zero (not read).
+    pub upper_zero: bool,
+    /// Only the bins `k < n/2` are needed: the final radix-2 pass (odd `log2 n`) computes only
+    /// them, and the rows of the other bins are left unspecified.
+    pub lower_half_out: bool,
 }
 
 /// `(x * w)` for one lane, `w = (wr, wi)`, with fused multiply-adds (`fma(xr, wr, -xi wi)`,
@@ -133,7 +171,13 @@ fn cmul(xr: f32, xi: f32, wr: f32, wi: f32) -> (f32, f32) {
 dispatched! {
     /// The portable strip FFT kernel (see [`StripFft::process`]); x86-64 CPUs with AVX run the
     /// explicit `avx` version instead.
-    fn strip_fft(data: &mut [Row], tw: &[[f32; 6]], inverse: bool, upper_zero: bool) {
+    fn strip_fft(
+        data: &mut [Row],
+        tw: &[[f32; 6]],
+        inverse: bool,
+        upper_zero: bool,
+        half_out: bool,
+    ) {
         let n = data.len();
         let mut s = n;
         let mut off = 0;
@@ -155,6 +199,16 @@ dispatched! {
             if first && upper_zero {
                 for pair in data.chunks_exact_mut(2) {
                     pair[1] = pair[0];
+                }
+            } else if half_out {
+                for pair in data.chunks_exact_mut(2) {
+                    let (x0, x1) = (pair[0], pair[1]);
+                    let mut z = Row::default();
+                    for l in 0..LANES {
+                        z.re[l] = x0.re[l] + x1.re[l];
+                        z.im[l] = x0.im[l] + x1.im[l];
+                    }
+                    pair[0] = z;
                 }
             } else {
                 for pair in data.chunks_exact_mut(2) {
@@ -504,47 +558,72 @@ macro_rules! strip_kernel {
             s: usize,
             tws: &[[f32; 6]],
         ) {
-            let q = s / 4;
             for blk in data.chunks_exact_mut(s) {
                 let p = blk.as_mut_ptr();
-                for (j, w) in tws.iter().enumerate().take(q) {
-                    // SAFETY: rows j + k q < s of this block; the ISA is enabled (contract).
-                    unsafe {
-                        let x0 = load(p.add(j));
-                        let x1 = load(p.add(j + q));
-                        let (x2, x3) = if ZERO {
-                            (zero(), zero())
-                        } else {
-                            (load(p.add(j + 2 * q)), load(p.add(j + 3 * q)))
-                        };
-                        let a = add(x0, x2);
-                        let c = sub(x0, x2);
-                        let b = add(x1, x3);
-                        let d = sub(x1, x3);
-                        let e = rot::<INV>(d);
-                        store(p.add(j), add(a, b));
-                        store(p.add(j + q), cmul(sub(a, b), splat(&w[2]), splat(&w[3])));
-                        store(
-                            p.add(j + 2 * q),
-                            cmul(add(c, e), splat(&w[0]), splat(&w[1])),
-                        );
-                        store(
-                            p.add(j + 3 * q),
-                            cmul(sub(c, e), splat(&w[4]), splat(&w[5])),
-                        );
-                    }
+                // SAFETY: in place on one block of `s` rows; the ISA is enabled (contract).
+                unsafe { butterflies::<INV, ZERO>(p, p, s, tws) };
+            }
+        }
+
+        /// The butterflies of one block of `s` rows, read from `src` and written to `dst`
+        /// (the same block, or disjoint ones); `ZERO`: rows `s/2 ..` of the source are zero
+        /// and not read.
+        ///
+        /// # Safety
+        /// The ISA is enabled in the caller; `src` points to `s` rows (`s / 2` with `ZERO`),
+        /// `dst` to `s` rows, both valid and 64-byte aligned; `tws.len() >= s / 4`.
+        #[inline(always)]
+        unsafe fn butterflies<const INV: bool, const ZERO: bool>(
+            src: *const Row,
+            dst: *mut Row,
+            s: usize,
+            tws: &[[f32; 6]],
+        ) {
+            let q = s / 4;
+            for (j, w) in tws.iter().enumerate().take(q) {
+                // SAFETY: rows j + k q < s of the block; each row is read before it is
+                // written; the ISA is enabled (contract).
+                unsafe {
+                    let x0 = load(src.add(j));
+                    let x1 = load(src.add(j + q));
+                    let (x2, x3) = if ZERO {
+                        (zero(), zero())
+                    } else {
+                        (load(src.add(j + 2 * q)), load(src.add(j + 3 * q)))
+                    };
+                    let a = add(x0, x2);
+                    let c = sub(x0, x2);
+                    let b = add(x1, x3);
+                    let d = sub(x1, x3);
+                    let e = rot::<INV>(d);
+                    store(dst.add(j), add(a, b));
+                    store(dst.add(j + q), cmul(sub(a, b), splat(&w[2]), splat(&w[3])));
+                    store(
+                        dst.add(j + 2 * q),
+                        cmul(add(c, e), splat(&w[0]), splat(&w[1])),
+                    );
+                    store(
+                        dst.add(j + 3 * q),
+                        cmul(sub(c, e), splat(&w[4]), splat(&w[5])),
+                    );
                 }
             }
         }
 
-        /// The passes of block sizes `s0, s0 / 4, ...` (then radix 2 if one is left) over the
-        /// blocks of `data` (a multiple of `s0`), with the twiddle table `tw` from block size
-        /// `s0` on, no zero rows.
+        /// The passes of block sizes `s0, s0 / 4, ...` (then radix 2 if one is left; with
+        /// `half_out` only its sums, the bins `k < n/2`) over the blocks of `data` (a multiple
+        /// of `s0`), with the twiddle table `tw` from block size `s0` on, no zero rows.
         ///
         /// # Safety
         /// The ISA is enabled in the caller.
         #[inline(always)]
-        unsafe fn rest(data: &mut [Row], s0: usize, tw: &[[f32; 6]], inverse: bool) {
+        unsafe fn rest(
+            data: &mut [Row],
+            s0: usize,
+            tw: &[[f32; 6]],
+            inverse: bool,
+            half_out: bool,
+        ) {
             let mut s = s0;
             let mut off = 0;
             while s >= 4 {
@@ -568,56 +647,67 @@ macro_rules! strip_kernel {
                     unsafe {
                         let (x0, x1) = (load(p), load(p.add(1)));
                         store(p, add(x0, x1));
-                        store(p.add(1), sub(x0, x1));
+                        if !half_out {
+                            store(p.add(1), sub(x0, x1));
+                        }
                     }
                 }
             }
         }
 
-        /// The strip FFT kernel (see `StripFft::process`).
+        /// The strip FFT kernel (see `StripFft::transform`): the first pass reads `src` (`n`
+        /// rows, `n / 2` with `upper_zero`; `None`: `data` itself) and writes `data`.
         ///
         /// # Safety
-        /// The CPU supports the ISA; `data.len()` is a power of two and `tw` its twiddle table.
+        /// The CPU supports the ISA; `data.len()` is a power of two and `tw` its twiddle table;
+        /// `src` has the length above.
         #[target_feature(enable = $feat)]
         pub(super) unsafe fn strip_fft(
+            src: Option<&[Row]>,
             data: &mut [Row],
             tw: &[[f32; 6]],
             inverse: bool,
             upper_zero: bool,
+            half_out: bool,
         ) {
             let n = data.len();
             if n == 2 {
+                if let Some(src) = src {
+                    data[..src.len()].copy_from_slice(src);
+                }
                 let p = data.as_mut_ptr();
                 // SAFETY: rows 0 and 1; the ISA is enabled here.
                 unsafe {
                     if upper_zero {
                         store(p.add(1), load(p));
                     } else {
-                        rest(data, 2, tw, inverse);
+                        rest(data, 2, tw, inverse, half_out);
                     }
                 }
                 return;
             }
+            let dst = data.as_mut_ptr();
+            let src = src.map_or(dst as *const Row, <[Row]>::as_ptr);
             // The first pass over the whole strip (where the zero rows are known), then the
             // later ones: pass by pass, or for long strips (from 256 rows, 64 KiB and more at
             // 16 lanes) on the blocks of `n / 4` rows one at a time, so that they stay in L1.
             // The same operations per element either way.
             let q = n / 4;
-            // SAFETY: the ISA is enabled here; `n` is a multiple of itself, and the later
-            // passes run on blocks that are multiples of `q`.
+            // SAFETY: the ISA is enabled here; `src` and `dst` as in the contract; `n` is a
+            // multiple of itself, and the later passes run on blocks that are multiples of `q`.
             unsafe {
                 match (inverse, upper_zero) {
-                    (false, false) => fused_pass::<false, false>(data, n, &tw[..q]),
-                    (false, true) => fused_pass::<false, true>(data, n, &tw[..q]),
-                    (true, false) => fused_pass::<true, false>(data, n, &tw[..q]),
-                    (true, true) => fused_pass::<true, true>(data, n, &tw[..q]),
+                    (false, false) => butterflies::<false, false>(src, dst, n, &tw[..q]),
+                    (false, true) => butterflies::<false, true>(src, dst, n, &tw[..q]),
+                    (true, false) => butterflies::<true, false>(src, dst, n, &tw[..q]),
+                    (true, true) => butterflies::<true, true>(src, dst, n, &tw[..q]),
                 }
                 if n >= super::DEPTH_FIRST_MIN {
                     for blk in data.chunks_exact_mut(q) {
-                        rest(blk, q, &tw[q..], inverse);
+                        rest(blk, q, &tw[q..], inverse, half_out);
                     }
                 } else {
-                    rest(data, q, &tw[q..], inverse);
+                    rest(data, q, &tw[q..], inverse, half_out);
                 }
             }
         }
@@ -736,11 +826,54 @@ mod tests {
                     let x = input(n, 5);
                     let (mut a, mut b) = (x.clone(), x.clone());
                     plan.process(&mut a, upper_zero);
-                    strip_fft(&mut b, &plan.tw, inverse, upper_zero);
+                    strip_fft(&mut b, &plan.tw, inverse, upper_zero, false);
                     for (ra, rb) in a.iter().zip(&b) {
                         for l in 0..LANES {
                             assert_eq!(ra.re[l].to_bits(), rb.re[l].to_bits(), "n {n}");
                             assert_eq!(ra.im[l].to_bits(), rb.im[l].to_bits(), "n {n}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn transform_from_a_source_and_pruned_gives_the_same_bins() {
+        // Read from a separate source, and with only the lower half of the bins wanted: those
+        // bins have the same bits as the full in-place transform, on the dispatched kernel and
+        // on the portable one, whatever `data` held before.
+        for n in [2usize, 4, 8, 32, 128, 256, 512] {
+            for inverse in [false, true] {
+                for upper_zero in [false, true] {
+                    for lower_half_out in [false, true] {
+                        let plan = StripFft::new(n, inverse);
+                        let len = if upper_zero { n / 2 } else { n };
+                        let x = input(n, 9);
+                        let mut want = x.clone();
+                        plan.process(&mut want, upper_zero);
+                        let prune = Prune {
+                            upper_zero,
+                            lower_half_out,
+                        };
+                        let mut got = input(n, 11);
+                        for r in got.iter_mut() {
+                            r.re[3] = f32::NAN;
+                        }
+                        plan.transform(Some(&x[..len]), &mut got, prune);
+                        let mut port = x.clone();
+                        strip_fft(&mut port, &plan.tw, inverse, upper_zero, lower_half_out);
+                        let kmax = if lower_half_out { n / 2 } else { n };
+                        for k in 0..kmax {
+                            let (w, g, p) =
+                                (want[plan.slot(k)], got[plan.slot(k)], port[plan.slot(k)]);
+                            for l in 0..LANES {
+                                let tag = format!("n {n} inv {inverse} {prune:?} bin {k}");
+                                assert_eq!(w.re[l].to_bits(), g.re[l].to_bits(), "{tag}");
+                                assert_eq!(w.im[l].to_bits(), g.im[l].to_bits(), "{tag}");
+                                assert_eq!(w.re[l].to_bits(), p.re[l].to_bits(), "{tag}");
+                                assert_eq!(w.im[l].to_bits(), p.im[l].to_bits(), "{tag}");
+                            }
                         }
                     }
                 }
