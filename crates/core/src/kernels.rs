@@ -2,8 +2,9 @@
 //!
 //! Each kernel has one portable implementation written so that LLVM vectorises it; on x86-64 the
 //! same code is also compiled with AVX2 + FMA enabled and chosen at run time when the CPU has
-//! them. Both variants compute the same operations in the same order (no `mul_add`), so they give
-//! bit-identical results.
+//! them. Both variants compute the same operations in the same order, so they give bit-identical
+//! results. [`sincos`] uses `mul_add`: one fused multiply-add instruction where FMA is enabled, a
+//! libm call (exact, but slow) in the baseline variant, which only CPUs without FMA run.
 
 use rustfft::num_complex::Complex32;
 
@@ -73,17 +74,21 @@ const DP3: f32 = 7.549_79e-8;
 /// sum also holds `n mod 4` in its low mantissa bits (the quadrant, read as integer bits: no
 /// float-to-int conversion, which LLVM scalarises for its saturating semantics); Cody-Waite
 /// reduction with pi/2 in three parts; minimax polynomials on [-pi/4, pi/4]; the quadrant swaps
-/// the two (a select) and flips their signs (an XOR of the sign bit).
+/// the two (a select) and flips their signs (an XOR of the sign bit). Fused multiply-adds
+/// throughout (12 fewer operations per value than separate ones: 0.95x the sensor frame time,
+/// `--example sensor_frames` side by side, 2-core Sapphire Rapids VM, 2026-12-14).
 #[inline(always)]
 pub fn sincos(x: f32) -> (f32, f32) {
     const MAGIC: f32 = 12_582_912.0;
-    let t = x * FRAC_2_PI + MAGIC;
+    let t = x.mul_add(FRAC_2_PI, MAGIC);
     let n = t - MAGIC;
     let q = t.to_bits();
-    let r = ((x - n * DP1) - n * DP2) - n * DP3;
+    let r = (-n).mul_add(DP3, (-n).mul_add(DP2, (-n).mul_add(DP1, x)));
     let z = r * r;
-    let s = r + r * z * (-1.666_665_5e-1 + z * (8.332_161e-3 + z * -1.951_529_6e-4));
-    let c = 1.0 - 0.5 * z + z * z * (4.166_664_6e-2 + z * (-1.388_731_6e-3 + z * 2.443_315_7e-5));
+    let ps = z.mul_add(z.mul_add(-1.951_529_6e-4, 8.332_161e-3), -1.666_665_5e-1);
+    let s = (r * z).mul_add(ps, r);
+    let pc = z.mul_add(z.mul_add(2.443_315_7e-5, -1.388_731_6e-3), 4.166_664_6e-2);
+    let c = (z * z).mul_add(pc, (-0.5f32).mul_add(z, 1.0));
     let swap = q & 1 != 0;
     let (ss, cc) = if swap { (c, s) } else { (s, c) };
     let sin = f32::from_bits(ss.to_bits() ^ ((q & 2) << 30));
@@ -93,7 +98,7 @@ pub fn sincos(x: f32) -> (f32, f32) {
 
 /// [`sincos`] of 16 lanes, the same operations in the same order (bit-identical results).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,fma")]
 #[inline]
 pub(crate) fn sincos_avx512(
     x: std::arch::x86_64::__m512,
@@ -101,22 +106,21 @@ pub(crate) fn sincos_avx512(
     use std::arch::x86_64::*;
     const MAGIC: f32 = 12_582_912.0;
     let k = _mm512_set1_ps;
-    let (add, sub, mul) = (_mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps);
-    let t = add(mul(x, k(FRAC_2_PI)), k(MAGIC));
+    let (fma, fnma, sub, mul) = (
+        _mm512_fmadd_ps,
+        _mm512_fnmadd_ps,
+        _mm512_sub_ps,
+        _mm512_mul_ps,
+    );
+    let t = fma(x, k(FRAC_2_PI), k(MAGIC));
     let n = sub(t, k(MAGIC));
     let q = _mm512_castps_si512(t);
-    let r = sub(sub(sub(x, mul(n, k(DP1))), mul(n, k(DP2))), mul(n, k(DP3)));
+    let r = fnma(n, k(DP3), fnma(n, k(DP2), fnma(n, k(DP1), x)));
     let z = mul(r, r);
-    let ps = add(
-        k(-1.666_665_5e-1),
-        mul(z, add(k(8.332_161e-3), mul(z, k(-1.951_529_6e-4)))),
-    );
-    let s = add(r, mul(mul(r, z), ps));
-    let pc = add(
-        k(4.166_664_6e-2),
-        mul(z, add(k(-1.388_731_6e-3), mul(z, k(2.443_315_7e-5)))),
-    );
-    let c = add(sub(k(1.0), mul(k(0.5), z)), mul(mul(z, z), pc));
+    let ps = fma(z, fma(z, k(-1.951_529_6e-4), k(8.332_161e-3)), k(-1.666_665_5e-1));
+    let s = fma(mul(r, z), ps, r);
+    let pc = fma(z, fma(z, k(2.443_315_7e-5), k(-1.388_731_6e-3)), k(4.166_664_6e-2));
+    let c = fma(mul(z, z), pc, fma(k(-0.5), z, k(1.0)));
     let one = _mm512_set1_epi32(1);
     let two = _mm512_set1_epi32(2);
     let swap = _mm512_test_epi32_mask(q, one);
