@@ -99,6 +99,36 @@ def test_batch_split_gives_same_bytes(small):
     assert full[4:].tobytes() == part.tobytes()
 
 
+def test_measure_is_sample_zero_of_a_batch(small):
+    # `measure` runs on the calling thread with the simulator's workspace; it must give the
+    # bytes of sample 0 of `measure_batch` (noise stream 0 of the seed), noisy or not.
+    rng = np.random.default_rng(8)
+    c = rng.normal(0, 0.3, (3, small.num_actuators))
+    batch = small.measure_batch(c, photons=1e5, seed=12)
+    assert small.measure(c[0], photons=1e5, seed=12).tobytes() == batch[0].tobytes()
+    assert small.measure(c[1]).tobytes() == small.measure_batch(c[1:2])[0].tobytes()
+
+
+def test_float64_phase_is_converted_in_rust(small):
+    # A float64 phase goes to Rust as is and is rounded to float32 there: the same bytes as a
+    # float32 phase, noisy or not; non-finite values (also float64 beyond the float32 range)
+    # still raise ValueError naming `phase`; a wrong shape names the expected one.
+    n = small.config.pupil_pixels
+    ph = np.random.default_rng(9).normal(0, 0.7, (n, n))
+    for kw in ({}, {"photons": 1e5, "seed": 2}):
+        want = small.measure_phase(ph.astype(np.float32), **kw)
+        assert small.measure_phase(ph, **kw).tobytes() == want.tobytes()
+    clean = small.measure_phase(ph.astype(np.float32)).tobytes()
+    assert small.measure_phase(np.asfortranarray(ph)).tobytes() == clean
+    for bad in (np.nan, np.inf, 1e300):
+        p = ph.copy()
+        p[n // 2, n // 2] = bad
+        with pytest.raises(ValueError, match="phase"):
+            small.measure_phase(p)
+    with pytest.raises(ValueError, match=rf"\({n}, {n}\)"):
+        small.measure_phase(np.zeros((n, n + 1)))
+
+
 def test_vector_map_round_trip(small):
     rng = np.random.default_rng(6)
     m = small.measure(rng.normal(0, 0.5, small.num_actuators))

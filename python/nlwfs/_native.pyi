@@ -34,7 +34,13 @@ class Simulator:
     def dm_phase(self, coeffs: NDArray[np.float32]) -> NDArray[np.float64]: ...
     def pupil_images(self, phase: NDArray[np.float32]) -> NDArray[np.float64]: ...
     def measure_phase(
-        self, phase: NDArray[np.float32], photons: float | None = None, seed: int = 0
+        self,
+        phase: NDArray[np.float32] | NDArray[np.float64],
+        photons: float | None = None,
+        seed: int = 0,
+    ) -> NDArray[np.float32]: ...
+    def measure(
+        self, coeffs: NDArray[np.float32], photons: float | None = None, seed: int = 0
     ) -> NDArray[np.float32]: ...
     def measure_batch(
         self,

@@ -97,7 +97,12 @@ class Simulator:
         ``photons=None`` is noiseless; otherwise Poisson noise for ``photons`` per frame (the
         expected total over the four images, of which the valid pixels are read out) from the
         stream ``seed`` (``None``: fresh entropy, not reproducible)."""
-        p = _as_f32(phase, "phase", self._phase_shape, check_finite=False)
+        a = np.asarray(phase)
+        if a.dtype == np.float64 and a.shape == self._phase_shape:
+            # Converted to float32 in Rust (GIL released), not by numpy.
+            p: NDArray[np.float32] | NDArray[np.float64] = np.ascontiguousarray(a)
+        else:
+            p = _as_f32(a, "phase", self._phase_shape, check_finite=False)
         return self._sim.measure_phase(p, _photons(photons), _seed(seed))
 
     def measure(
@@ -105,7 +110,7 @@ class Simulator:
     ) -> NDArray[np.float32]:
         """``measure_phase(dm_phase(coeffs))``, without the float64 round trip."""
         c = _as_f32(coeffs, "coeffs", (self.num_actuators,))
-        return self._sim.measure_batch(c[None, :], _photons(photons), _seed(seed), 0)[0]
+        return self._sim.measure(c, _photons(photons), _seed(seed))
 
     def measure_batch(
         self,

@@ -117,9 +117,17 @@ pub(crate) fn sincos_avx512(
     let q = _mm512_castps_si512(t);
     let r = fnma(n, k(DP3), fnma(n, k(DP2), fnma(n, k(DP1), x)));
     let z = mul(r, r);
-    let ps = fma(z, fma(z, k(-1.951_529_6e-4), k(8.332_161e-3)), k(-1.666_665_5e-1));
+    let ps = fma(
+        z,
+        fma(z, k(-1.951_529_6e-4), k(8.332_161e-3)),
+        k(-1.666_665_5e-1),
+    );
     let s = fma(mul(r, z), ps, r);
-    let pc = fma(z, fma(z, k(2.443_315_7e-5), k(-1.388_731_6e-3)), k(4.166_664_6e-2));
+    let pc = fma(
+        z,
+        fma(z, k(2.443_315_7e-5), k(-1.388_731_6e-3)),
+        k(4.166_664_6e-2),
+    );
     let c = fma(mul(z, z), pc, fma(k(-0.5), z, k(1.0)));
     let one = _mm512_set1_epi32(1);
     let two = _mm512_set1_epi32(2);
@@ -163,6 +171,15 @@ dispatched! {
             bad += b;
         }
         ok[0] = bad == 0;
+    }
+}
+
+dispatched! {
+    /// `out[i] = x[i] as f32` (round to nearest; beyond the `f32` range: infinite).
+    pub fn f64_to_f32(x: &[f64], out: &mut [f32]) {
+        for (o, &v) in out.iter_mut().zip(x) {
+            *o = v as f32;
+        }
     }
 }
 

@@ -9,6 +9,7 @@ use crate::config::SimConfig;
 use crate::dm::DeformableMirror;
 use crate::error::{Error, Result};
 use crate::grid::Grid;
+use crate::kernels;
 use crate::noise::{add_poisson_noise, stream_rng};
 use crate::odwfs::{Odwfs, OdwfsWorkspace};
 use rand_chacha::ChaCha8Rng;
@@ -217,6 +218,27 @@ impl Simulator {
         let images = std::mem::take(&mut ws.images);
         let r = self.normalized_differences(&images, out);
         ws.images = images;
+        r
+    }
+
+    /// [`Simulator::measure_phase_into`] of a float64 phase (rad, `n x n`), converted to
+    /// float32 into `ws.phase` first.
+    pub fn measure_phase_f64_into(
+        &self,
+        phase: &[f64],
+        photons: Option<f64>,
+        rng: Option<&mut ChaCha8Rng>,
+        ws: &mut Workspace,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let n2 = self.cfg.pupil_pixels * self.cfg.pupil_pixels;
+        if phase.len() != n2 {
+            return Err(Error::shape("phase", n2, phase.len()));
+        }
+        let mut ph = std::mem::take(&mut ws.phase);
+        kernels::f64_to_f32(phase, &mut ph);
+        let r = self.measure_phase_into(&ph, photons, rng, ws, out);
+        ws.phase = ph;
         r
     }
 

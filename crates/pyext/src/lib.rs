@@ -34,13 +34,20 @@ fn to_py(e: Error) -> PyErr {
     }
 }
 
-fn slice<'a>(a: &'a PyReadonlyArrayDyn<'_, f32>, name: &str) -> PyResult<&'a [f32]> {
+fn slice<'a, T: numpy::Element>(a: &'a PyReadonlyArrayDyn<'_, T>, name: &str) -> PyResult<&'a [T]> {
     a.as_slice().map_err(|_| {
-        PyValueError::new_err(format!("`{name}` must be a C-contiguous float32 array"))
+        PyValueError::new_err(format!(
+            "`{name}` must be a C-contiguous {} array",
+            std::any::type_name::<T>()
+        ))
     })
 }
 
-fn check_shape(a: &PyReadonlyArrayDyn<'_, f32>, name: &str, expected: &[usize]) -> PyResult<()> {
+fn check_shape<T: numpy::Element>(
+    a: &PyReadonlyArrayDyn<'_, T>,
+    name: &str,
+    expected: &[usize],
+) -> PyResult<()> {
     if a.shape() != expected {
         return Err(PyValueError::new_err(format!(
             "`{name}` must have shape {expected:?}, got {:?}",
@@ -48,6 +55,12 @@ fn check_shape(a: &PyReadonlyArrayDyn<'_, f32>, name: &str, expected: &[usize]) 
         )));
     }
     Ok(())
+}
+
+/// A pupil phase as given from Python.
+enum Phase<'a> {
+    F32(&'a [f32]),
+    F64(&'a [f64]),
 }
 
 /// The simulated DM + g-ODWFS + photon-noise system of one configuration.
@@ -151,18 +164,64 @@ impl Simulator {
             .into_pyarray(py))
     }
 
-    /// Normalised differences `(2, n_out, n_out)` of a pupil phase `(n, n)` (rad).
+    /// Normalised differences `(2, n_out, n_out)` of a pupil phase `(n, n)` (rad), float32 or
+    /// float64 (converted to float32 in Rust, with the GIL released).
     #[pyo3(signature = (phase, photons=None, seed=0))]
     fn measure_phase<'py>(
         &self,
         py: Python<'py>,
-        phase: PyReadonlyArrayDyn<'py, f32>,
+        phase: &Bound<'py, PyAny>,
         photons: Option<f64>,
         seed: u64,
     ) -> PyResult<Bound<'py, PyArray3<f32>>> {
         let n = self.sim.pupil_pixels();
-        check_shape(&phase, "phase", &[n, n])?;
-        let ph = slice(&phase, "phase")?;
+        let no = self.sim.output_pixels();
+        let mut out = vec![0f32; self.sim.map_len()];
+        let run = |ph: Phase<'_>, out: &mut [f32]| -> nlwfs_core::Result<()> {
+            let mut ws = self
+                .ws
+                .lock()
+                .map_err(|_| Error::value("workspace", "poisoned"))?;
+            let mut rng = stream_rng(seed, 0);
+            match ph {
+                Phase::F32(p) => {
+                    self.sim
+                        .measure_phase_into(p, photons, Some(&mut rng), &mut ws, out)
+                }
+                Phase::F64(p) => {
+                    self.sim
+                        .measure_phase_f64_into(p, photons, Some(&mut rng), &mut ws, out)
+                }
+            }
+        };
+        if let Ok(p) = phase.extract::<PyReadonlyArrayDyn<'py, f64>>() {
+            check_shape(&p, "phase", &[n, n])?;
+            let ph = slice(&p, "phase")?;
+            py.detach(|| run(Phase::F64(ph), &mut out)).map_err(to_py)?;
+        } else {
+            let p: PyReadonlyArrayDyn<'py, f32> = phase.extract()?;
+            check_shape(&p, "phase", &[n, n])?;
+            let ph = slice(&p, "phase")?;
+            py.detach(|| run(Phase::F32(ph), &mut out)).map_err(to_py)?;
+        }
+        Ok(Array3::from_shape_vec((2, no, no), out)
+            .expect("map shape")
+            .into_pyarray(py))
+    }
+
+    /// Normalised differences `(2, n_out, n_out)` of the DM shape `coeffs` `(n_act,)`, on the
+    /// calling thread with the simulator's workspace (noise stream 0 of `seed`, as sample 0 of
+    /// `measure_batch`).
+    #[pyo3(signature = (coeffs, photons=None, seed=0))]
+    fn measure<'py>(
+        &self,
+        py: Python<'py>,
+        coeffs: PyReadonlyArrayDyn<'py, f32>,
+        photons: Option<f64>,
+        seed: u64,
+    ) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        check_shape(&coeffs, "coeffs", &[self.sim.num_actuators()])?;
+        let c = slice(&coeffs, "coeffs")?;
         let no = self.sim.output_pixels();
         let mut out = vec![0f32; self.sim.map_len()];
         py.detach(|| -> nlwfs_core::Result<()> {
@@ -172,7 +231,7 @@ impl Simulator {
                 .map_err(|_| Error::value("workspace", "poisoned"))?;
             let mut rng = stream_rng(seed, 0);
             self.sim
-                .measure_phase_into(ph, photons, Some(&mut rng), &mut ws, &mut out)
+                .measure_into(c, photons, Some(&mut rng), &mut ws, &mut out)
         })
         .map_err(to_py)?;
         Ok(Array3::from_shape_vec((2, no, no), out)
