@@ -502,9 +502,12 @@ impl Layer {
     ) {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
+            if crate::kernels::has_avx512() {
+                // SAFETY: the CPU supports AVX-512F, AVX2 and FMA, checked just above.
+                unsafe { self.render_avx512(t_s, x_first, y_first, nx, ny, out, add) };
+                return;
+            }
+            if crate::kernels::has_avx2_fma() {
                 // SAFETY: the CPU supports AVX2 and FMA, checked just above.
                 unsafe { self.render_avx2_fma(t_s, x_first, y_first, nx, ny, out, add) };
                 return;
@@ -520,6 +523,26 @@ impl Layer {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     unsafe fn render_avx2_fma(
+        &self,
+        t_s: f64,
+        x_first: f64,
+        y_first: f64,
+        nx: usize,
+        ny: usize,
+        out: &mut [f32],
+        add: bool,
+    ) {
+        self.render_impl::<true>(t_s, x_first, y_first, nx, ny, out, add);
+    }
+
+    /// [`Layer::render_impl`] compiled for AVX-512 (16-wide vectors, fused multiply-adds): the
+    /// same operations per pixel as the AVX2 version, so the same bits.
+    ///
+    /// # Safety
+    /// The CPU must support AVX-512F, AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    unsafe fn render_avx512(
         &self,
         t_s: f64,
         x_first: f64,
@@ -1369,6 +1392,28 @@ mod tests {
                 );
                 let r = reference_value(layer, t, px, py);
                 assert!((v as f64 - r).abs() < 1e-4, "{v} vs {r}");
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn atmosphere_avx512_kernel_is_bit_identical_to_avx2() {
+        if !crate::kernels::has_avx512() {
+            return;
+        }
+        let atm = Atmosphere::new(&windy(64, 9.0, 37.0), 22).unwrap();
+        let layer = &atm.layers()[0];
+        for (t, x0, y0, nx, ny) in [(0.0, -4.0, -4.0, 64, 64), (1.234, 3.3, -17.1, 70, 9)] {
+            for add in [false, true] {
+                let mut a = vec![0.25f32; nx * ny];
+                let mut b = a.clone();
+                // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked above).
+                unsafe {
+                    layer.render_avx512(t, x0, y0, nx, ny, &mut a, add);
+                    layer.render_avx2_fma(t, x0, y0, nx, ny, &mut b, add);
+                }
+                assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
             }
         }
     }
