@@ -21,7 +21,7 @@
 //!   `phi[y][x] = sum_{t, u} C[qy - t][qx - u] * K[P t + py][P u + px]` over a few taps (at
 //!   paper size 6 x 6, of which 31.5 per pixel on average are nonzero). The coefficient rows are
 //!   upsampled (each value repeated `P` times) into a small aligned stack ring, so that a tap is
-//!   one load, one multiply and one add per vector of output pixels, accumulated in registers
+//!   one load and one fused multiply-add per vector of output pixels, accumulated in registers
 //!   (128 pixels per block with AVX-512) and written once. The adjoint runs the same taps the
 //!   other way round, one band of `P` pupil rows at a time. Kernels are compiled portable, AVX2
 //!   and AVX-512, all with the same operations in the same order (bit-identical results).
@@ -405,7 +405,10 @@ enum Path {
 }
 
 /// Instruction sets the regular-path kernels are compiled for. All variants run the same
-/// operations in the same order (no `mul_add`), so they give bit-identical results.
+/// operations in the same order, so they give bit-identical results. A tap is a fused
+/// multiply-add (`mul_add`): one instruction with FMA (0.87x the AVX-512 phase time of separate
+/// ones, `dm_timing_paper`, 2-core Sapphire Rapids VM, 2026-12-14), a libm call in the portable
+/// variant on x86-64 CPUs without FMA (about 30x slower there; those CPUs predate 2013).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Isa {
     Portable,
@@ -734,7 +737,7 @@ macro_rules! tap_vectors {
             let us: &[f32; LANES] = $u[$s * LANES..($s + 1) * LANES].try_into().expect("block");
             let a = &mut $acc[$s];
             for l in 0..LANES {
-                a[l] += us[l] * k[l];
+                a[l] = us[l].mul_add(k[l], a[l]);
             }
         })*
     }};
