@@ -174,12 +174,27 @@ dispatched! {
     }
 }
 
+/// `out[i] = x[i] as f32` (round to nearest; beyond the `f32` range: infinite), and whether
+/// every converted value is finite (one pass).
+pub fn f64_to_f32(x: &[f64], out: &mut [f32]) -> bool {
+    let mut ok = true;
+    f64_to_f32_into(x, out, std::slice::from_mut(&mut ok));
+    ok
+}
+
 dispatched! {
-    /// `out[i] = x[i] as f32` (round to nearest; beyond the `f32` range: infinite).
-    pub fn f64_to_f32(x: &[f64], out: &mut [f32]) {
-        for (o, &v) in out.iter_mut().zip(x) {
-            *o = v as f32;
+    fn f64_to_f32_into(x: &[f64], out: &mut [f32], ok: &mut [bool]) {
+        let mut bad = 0u32;
+        for (oc, xc) in out.chunks_mut(64).zip(x.chunks(64)) {
+            let mut b = 0u32;
+            for (o, &v) in oc.iter_mut().zip(xc) {
+                let f = v as f32;
+                *o = f;
+                b += u32::from(f.abs() >= f32::INFINITY || f.is_nan());
+            }
+            bad += b;
         }
+        ok[0] = bad == 0;
     }
 }
 
@@ -207,6 +222,21 @@ mod tests {
                 assert!(!all_finite(&x), "{bad} at {i}");
                 x[i] = f32::MAX;
                 assert!(all_finite(&x));
+            }
+        }
+    }
+
+    #[test]
+    fn f64_to_f32_converts_and_finds_every_bad_value() {
+        let x: Vec<f64> = (0..1000).map(|i| (i as f64 * 0.37).sin() * 1e3).collect();
+        let mut out = vec![0f32; 1000];
+        assert!(f64_to_f32(&x, &mut out));
+        assert!(out.iter().zip(&x).all(|(&o, &v)| o == v as f32));
+        for bad in [f64::NAN, f64::INFINITY, -1e300, 1e39] {
+            for i in [0usize, 63, 64, 999] {
+                let mut y = x.clone();
+                y[i] = bad;
+                assert!(!f64_to_f32(&y, &mut out), "{bad} at {i}");
             }
         }
     }

@@ -638,13 +638,24 @@ impl Odwfs {
         ws: &mut OdwfsWorkspace,
         out: &mut [f32],
     ) -> Result<()> {
+        if !kernels::all_finite(phase) {
+            self.check_phase(phase)?;
+            return Err(Error::NonFinite("phase"));
+        }
+        self.pupil_images_of_finite(phase, ws, out)
+    }
+
+    /// [`Odwfs::pupil_images`] of a phase already known to be finite (not checked again).
+    pub(crate) fn pupil_images_of_finite(
+        &self,
+        phase: &[f32],
+        ws: &mut OdwfsWorkspace,
+        out: &mut [f32],
+    ) -> Result<()> {
         self.check_phase(phase)?;
         let no2 = self.n_out * self.n_out;
         if out.len() != 4 * no2 {
             return Err(Error::shape("pupil_images", 4 * no2, out.len()));
-        }
-        if !kernels::all_finite(phase) {
-            return Err(Error::NonFinite("phase"));
         }
         let (xp, rest) = out.split_at_mut(no2);
         let (xm, rest) = rest.split_at_mut(no2);

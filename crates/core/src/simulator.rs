@@ -181,6 +181,17 @@ impl Simulator {
         out: &mut [f32],
     ) -> Result<()> {
         self.wfs.pupil_images(phase, &mut ws.wfs, &mut ws.images)?;
+        self.noise_and_differences(photons, rng, ws, out)
+    }
+
+    /// The photon noise (if `photons`) and the normalised differences of `ws.images`.
+    fn noise_and_differences(
+        &self,
+        photons: Option<f64>,
+        rng: Option<&mut ChaCha8Rng>,
+        ws: &mut Workspace,
+        out: &mut [f32],
+    ) -> Result<()> {
         if let Some(ph) = photons {
             if !(ph.is_finite() && ph > 0.0) {
                 return Err(Error::value(
@@ -235,11 +246,13 @@ impl Simulator {
         if phase.len() != n2 {
             return Err(Error::shape("phase", n2, phase.len()));
         }
-        let mut ph = std::mem::take(&mut ws.phase);
-        kernels::f64_to_f32(phase, &mut ph);
-        let r = self.measure_phase_into(&ph, photons, rng, ws, out);
-        ws.phase = ph;
-        r
+        // One pass converts and checks finiteness (then not checked again by the sensor).
+        if !kernels::f64_to_f32(phase, &mut ws.phase) {
+            return Err(Error::NonFinite("phase"));
+        }
+        self.wfs
+            .pupil_images_of_finite(&ws.phase, &mut ws.wfs, &mut ws.images)?;
+        self.noise_and_differences(photons, rng, ws, out)
     }
 
     /// Measurement map of the DM shape `coeffs`; the DM phase is left in `ws.phase`.
