@@ -189,8 +189,10 @@ impl<'a> LoopRunner<'a> {
         let stroke = self.cfg.stroke_limit_rad as f32;
         let mut ws = sim.workspace();
         let mut rng = stream_rng(run_seed(seed, run, 2), 0);
-        let mut atm_phase = vec![0f32; n * n];
-        let mut dm_phase = vec![0f32; n * n];
+        // The residual `atm - DM(c)`, computed as `atm + DM(-c)` in place (the same bits on the
+        // regular DM path: negation is exact), so the DM phase is never stored on its own.
+        let mut residual = vec![0f32; n * n];
+        let mut neg_c = vec![0f32; na];
         let mut map = vec![0f32; sim.map_len()];
         let mut vector = vec![0f32; sim.num_measurements()];
         let mut c = vec![0f32; na];
@@ -201,12 +203,12 @@ impl<'a> LoopRunner<'a> {
             clipped: 0,
         };
         for k in 0..iters {
-            atm.phase_into(&mut atm_phase)?;
-            sim.dm().phase_into(&c, &mut dm_phase)?;
-            for (r, a) in dm_phase.iter_mut().zip(&atm_phase) {
-                *r = a - *r;
+            atm.phase_into(&mut residual)?;
+            for (m, &v) in neg_c.iter_mut().zip(&c) {
+                *m = -v;
             }
-            let residual = &dm_phase;
+            sim.dm().add_phase(&neg_c, &mut residual);
+            let residual = &residual;
             trace.residual_rms.push(self.metrics.rms(residual) as f32);
             sim.measure_phase_into(residual, self.photons, Some(&mut rng), &mut ws, &mut map)?;
             // The sensor computes the on-axis focal sample of the residual anyway.

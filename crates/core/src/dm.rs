@@ -198,7 +198,6 @@ impl DeformableMirror {
     }
 
     /// `out += sum_i coeffs[i] * f_i` (lengths checked by the caller).
-    #[cfg_attr(not(test), allow(dead_code))]
     pub(crate) fn add_phase(&self, coeffs: &[f32], out: &mut [f32]) {
         self.apply(self.path_for(coeffs), coeffs, out, true);
     }
