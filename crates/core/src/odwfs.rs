@@ -39,10 +39,11 @@
 //! transposed back), the column transforms on strips of 16 focal columns, and the short
 //! focal-to-pupil transforms partly on strips, partly by rustfft. Otherwise the general path
 //! transposes between rustfft passes. They agree to float rounding (tested); the strip path
-//! took about half the general path's time at paper size
+//! took under half the general path's time at paper size
 //! (`cargo test -p nlwfs-core --release --lib odwfs_paths_timing -- --ignored --nocapture`:
-//! 445 vs 899 us, 2-core Sapphire Rapids VM, 2026-12-14, a busy period), and about 0.67-0.73x
-//! the strip path of nlwfs 0.4.0 side by side (`--example sensor_frames`, the same machine).
+//! 313 vs 711 and 382 vs 863 us, nlwfs 0.5.0, 2-core Sapphire Rapids VM, 2026-12-14). The column
+//! transforms of length `P` read the row transforms' strips in place, and every strip transform
+//! skips the bins past those it keeps ([`Prune`]).
 
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
