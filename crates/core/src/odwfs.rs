@@ -722,8 +722,7 @@ impl Odwfs {
         self.row_transforms_strips(st, phase, ws);
         let nr = st.nr;
         // Rows below `half` are gathered; the rest is zero padding (not read when `P >= 2n`).
-        let upper_zero = p >= 2 * n;
-        let half = if upper_zero { p / 2 } else { p };
+        let half = if st.prune_p.upper_zero { p / 2 } else { p };
         if nb < qb {
             ws.rowy.fill(Complex32::default());
         }

@@ -57,6 +57,16 @@ fn check_shape<T: numpy::Element>(
     Ok(())
 }
 
+/// `a` as a slice, after checking that its shape is `expected`.
+fn shaped<'a, T: numpy::Element>(
+    a: &'a PyReadonlyArrayDyn<'_, T>,
+    name: &str,
+    expected: &[usize],
+) -> PyResult<&'a [T]> {
+    check_shape(a, name, expected)?;
+    slice(a, name)
+}
+
 /// A pupil phase as given from Python.
 enum Phase<'a> {
     F32(&'a [f32]),
@@ -195,15 +205,14 @@ impl Simulator {
             }
         };
         if let Ok(p) = phase.extract::<PyReadonlyArrayDyn<'py, f64>>() {
-            check_shape(&p, "phase", &[n, n])?;
-            let ph = slice(&p, "phase")?;
-            py.detach(|| run(Phase::F64(ph), &mut out)).map_err(to_py)?;
+            let ph = Phase::F64(shaped(&p, "phase", &[n, n])?);
+            py.detach(|| run(ph, &mut out))
         } else {
             let p: PyReadonlyArrayDyn<'py, f32> = phase.extract()?;
-            check_shape(&p, "phase", &[n, n])?;
-            let ph = slice(&p, "phase")?;
-            py.detach(|| run(Phase::F32(ph), &mut out)).map_err(to_py)?;
+            let ph = Phase::F32(shaped(&p, "phase", &[n, n])?);
+            py.detach(|| run(ph, &mut out))
         }
+        .map_err(to_py)?;
         Ok(Array3::from_shape_vec((2, no, no), out)
             .expect("map shape")
             .into_pyarray(py))
@@ -220,8 +229,7 @@ impl Simulator {
         photons: Option<f64>,
         seed: u64,
     ) -> PyResult<Bound<'py, PyArray3<f32>>> {
-        check_shape(&coeffs, "coeffs", &[self.sim.num_actuators()])?;
-        let c = slice(&coeffs, "coeffs")?;
+        let c = shaped(&coeffs, "coeffs", &[self.sim.num_actuators()])?;
         let no = self.sim.output_pixels();
         let mut out = vec![0f32; self.sim.map_len()];
         py.detach(|| -> nlwfs_core::Result<()> {
