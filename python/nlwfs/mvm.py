@@ -105,8 +105,9 @@ class Mvm:
         (``ValueError`` naming the differing fields). ``precision``: 'fp32', 'int16' (within
         ~1e-4 of fp32), 'int16-factored' (``G^-1 (A^T s)`` with ``G = A^T A + alpha I``: the
         sparse part of ``A`` in int16 and ``G^-1`` in fp32, 5.7 MB instead of 11 MB streamed per
-        frame at paper size, within 5e-4 .. 9e-4 of fp32 (``examples/mvm_factored.rs``,
-        ``benchmarks/mvm_apply.py``); one thread; the fastest accurate choice for
+        frame at paper size, 5.3e-4 relative RMS from fp32 on noisy frames
+        (``examples/mvm_factored.rs``, 2-core Sapphire Rapids VM, 2026-12-14; other inputs, e.g.
+        ``benchmarks/mvm_apply.py``'s, can give more); one thread; the fastest accurate choice for
         closed-loop runs) or 'int8' (~5 % error); ``threads``: 1 or 2 (a persistent worker
         thread computes half the rows; dense precisions only)."""
         p = os.fspath(path)

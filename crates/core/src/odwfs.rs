@@ -33,8 +33,9 @@
 //!
 //! Two implementations of the same transforms: when `P` and `Q` are powers of two and `n_out`
 //! a multiple of 16 (both presets), the strip path (`images_strips`) runs the transforms on
-//! strips of 16 columns at once ([`crate::strip_fft`], 2-2.6x rustfft per transform at 128 and
-//! 512 with AVX-512): the row transforms on strips of 16 pupil rows (the phase read in 16 x 16
+//! strips of 16 columns at once ([`crate::strip_fft`]: 2.5x and 2.0x rustfft's speed per
+//! transform at 128 and 512 with AVX-512, `strip_fft_timing`, 2-core Sapphire Rapids VM,
+//! 2026-12-14): the row transforms on strips of 16 pupil rows (the phase read in 16 x 16
 //! blocks and transposed in registers, `exp(i phase)` computed in that layout, the needed bins
 //! transposed back), the column transforms on strips of 16 focal columns, and the short
 //! focal-to-pupil transforms partly on strips, partly by rustfft. Otherwise the general path
