@@ -104,7 +104,8 @@ class Mvm:
         """Load a saved MVM. With ``config``, a file calibrated for another system is refused
         (``ValueError`` naming the differing fields). ``precision``: 'fp32', 'int16' (within
         ~1e-4 of fp32), 'int16-factored' (``G^-1 (A^T s)`` with ``G = A^T A + alpha I``: the
-        sparse part of ``A`` in int16 and ``G^-1`` in fp32, 5.7 MB instead of 11 MB streamed per
+        sparse part of ``A`` in int16 (its far tail in int8, the same integers) and ``G^-1`` in
+        fp32, 4.7 MB instead of 11 MB streamed per
         frame at paper size, 5.3e-4 relative RMS from fp32 on noisy frames
         (``examples/mvm_factored.rs``, 2-core Sapphire Rapids VM, 2026-12-14; other inputs, e.g.
         ``benchmarks/mvm_apply.py``'s, can give more); one thread; the fastest accurate choice for

@@ -100,7 +100,11 @@ fn main() {
             Box::new(|s, o| i16m.apply(s, o).unwrap()),
         ),
         (
-            format!("factored 1e-4 ({:.1} % of A)", 100.0 * fa.stored_fraction()),
+            format!(
+                "factored 1e-4 ({:.1} % of A, {:.0} % int8)",
+                100.0 * fa.stored_fraction(),
+                100.0 * fa.int8_fraction()
+            ),
             fa.weight_bytes(),
             Box::new(|s, o| fa.apply(s, o).unwrap()),
         ),

@@ -26,9 +26,9 @@
 //! [`FastMvm`] stores `R` in fp32, int16 or int8 (see [`Precision`]) and applies it without
 //! heap allocation, with AVX-512 / AVX2 / scalar kernels chosen at run time and an optional
 //! persistent worker thread. [`FactoredMvm`] ([`Mvm::factored`]) applies the same `R` as
-//! `G^-1 (A^T s)`, `G = A^T A + alpha I`, with the sparse part of `A` in int16 and `G^-1` in
-//! fp32 (its upper triangle): 5.7 MB per call instead of 11 MB (int16 `R`) at paper size, one
-//! thread.
+//! `G^-1 (A^T s)`, `G = A^T A + alpha I`, with the sparse part of `A` in int16 (its far tail in
+//! int8, the same integers) and `G^-1` in fp32 (its upper triangle): 4.7 MB per call instead of
+//! 11 MB (int16 `R`) at paper size, one thread.
 //!
 //! Precision budget: `||c_q - c_32|| / ||c_32|| <= 0.1 %` on `s = A c + n`. Measured at paper
 //! scale (848 x 6456, gradient-sensor-like `A`, `c ~ N(0, 0.1^2)`, noise 1e-3 .. 1e-2, best

@@ -4,16 +4,19 @@
 //! `R = G^-1 A^T` is dense (`G^-1` spreads every actuator's response over the pupil), but `A`
 //! is not: the response of one Gaussian actuator is concentrated around it. [`FactoredMvm`]
 //! keeps, per actuator `j`, the 16-element chunks of column `j` of `A` (measurements in the
-//! order `order`, see below) that hold an entry above `threshold * max_i |A_ij|`, as int16
-//! with one fp32 scale per actuator, plus a chunk index (u16). `y = A^T s` is then a sparse
+//! order `order`, see below) that hold an entry above `threshold * max_i |A_ij|`, quantised to
+//! int16 with one fp32 scale per actuator, plus a chunk index (u16). A chunk whose int16 values
+//! all lie in -127..=127 (the response's far tail) is stored as int8 instead: the same integers
+//! in half the bytes, so nothing is lost. `y = A^T s` is then a sparse
 //! dot product per actuator, and `out = G^-1 y` is a symmetric product that reads the upper
 //! triangle of `G^-1` once (`mvm/symmetric.rs`: 1.45 MB instead of 2.9 MB at paper size), in
 //! fp32 by default (other precisions: a dense [`FastMvm`]): `G^-1 y` cancels strongly (the poorly sensed modes dominate `G^-1`, the
 //! well sensed ones dominate `y`), and int16 `G^-1` costs 5.6e-3 relative error at paper size.
 //!
 //! Paper size (848 x 6456, beta = 1/3, alpha = 0.55, `threshold = 1e-4`, y map column-major):
-//! 36 % of `A` is stored (146 chunks per actuator), 4.2 MB with the indices plus 1.45 MB of
-//! fp32 `G^-1` (its upper triangle), against 11 MB for the dense int16 `R`; the result is within 5.3e-4 relative
+//! 36 % of `A` is stored (146 chunks per actuator, about half of them int8), 3.2 MB with the
+//! indices plus 1.45 MB of fp32 `G^-1` (its upper triangle), against 11 MB for the dense int16
+//! `R`; the result is within 5.3e-4 relative
 //! RMS of the fp32 `R s` on noisy frames of 0.05 .. 1 rad RMS (the reduced-precision budget is
 //! 1e-3; test `factored_matches_dense_paper_size`, numbers from `examples/mvm_factored.rs`).
 //!
@@ -24,9 +27,10 @@
 //! [`FactoredMvm::new`] takes that order as a permutation (`sp[k] = s[order[k]]`); the
 //! measurement vector `s` given to [`FactoredMvm::apply`] is in the usual order.
 //!
-//! Arithmetic (identical on every ISA, so results are bit-identical): per actuator, chunk `k`
-//! (counted within the actuator) is accumulated into accumulator `k mod 4` of 16 fp32 lanes,
-//! lane `l` with `fma(w_l, x_l, acc_l)`; the four accumulators are summed as
+//! Arithmetic (identical on every ISA, so results are bit-identical): per actuator, its int16
+//! chunks in index order, chunk `k` (counted among them) accumulated into accumulator `k mod 4`
+//! of 16 fp32 lanes, lane `l` with `fma(w_l, x_l, acc_l)`; then its int8 chunks the same way
+//! into the same accumulators (`k` counted again from 0); the four accumulators are summed as
 //! `(a0 + a1) + (a2 + a3)`, then the 16 lanes by the halving tree 8, 4, 2, 1, then multiplied
 //! by the actuator's scale. `G^-1 y` follows the symmetric kernel's order (or [`FastMvm`]'s).
 
@@ -76,6 +80,11 @@ impl Default for FactoredOptions {
 #[derive(Clone, Copy)]
 struct Line([i16; 32]);
 
+/// A 64-byte aligned line of 64 int8 weights (four chunks).
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct Line8([i8; 64]);
+
 /// A 64-byte aligned line of 16 floats.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
@@ -96,12 +105,18 @@ struct Data {
     n_act: usize,
     n_meas: usize,
     order: Vec<u32>,
-    /// Chunks of actuator `j`: `ofs[j] .. ofs[j + 1]`.
+    /// int16 chunks of actuator `j`: `ofs[j] .. ofs[j + 1]`.
     ofs: Vec<u32>,
-    /// Chunk positions in the permuted measurements (units of 16 elements).
+    /// Their positions in the permuted measurements (units of 16 elements).
     idx: Vec<u16>,
-    /// Quantised weights, 16 per chunk (two chunks per line).
+    /// Their quantised weights, 16 per chunk (two chunks per line).
     vals: Vec<Line>,
+    /// int8 chunks of actuator `j` (all values in -127..=127): `ofs8[j] .. ofs8[j + 1]`.
+    ofs8: Vec<u32>,
+    /// Their positions.
+    idx8: Vec<u16>,
+    /// Their weights (same scale as the int16 ones), 16 per chunk (four chunks per line).
+    vals8: Vec<Line8>,
     /// Per-actuator dequantisation scales.
     scales: Vec<f32>,
     /// `G^-1`, row-major fp32 (to build the int16 appliers of clones).
@@ -142,7 +157,8 @@ impl std::fmt::Debug for FactoredMvm {
         f.debug_struct("FactoredMvm")
             .field("n_act", &self.data.n_act)
             .field("n_meas", &self.data.n_meas)
-            .field("chunks", &self.data.idx.len())
+            .field("chunks_i16", &self.data.idx.len())
+            .field("chunks_i8", &self.data.idx8.len())
             .field("isa", &self.data.isa)
             .finish()
     }
@@ -223,42 +239,58 @@ impl FactoredMvm {
             ));
         }
         let mut ofs = Vec::with_capacity(n_act + 1);
-        let mut idx = Vec::new();
+        let mut ofs8 = Vec::with_capacity(n_act + 1);
+        let (mut idx, mut idx8) = (Vec::new(), Vec::new());
+        let mut kept = Vec::new();
         let mut q: Vec<i16> = Vec::new();
+        let mut q8: Vec<i8> = Vec::new();
         let mut scales = Vec::with_capacity(n_act);
         let mut col = vec![0f64; n_chunks * CH];
         ofs.push(0u32);
+        ofs8.push(0u32);
         for j in 0..n_act {
             let src = &a[j * n_meas..(j + 1) * n_meas];
             for (c, &k) in col.iter_mut().zip(&order) {
                 *c = f64::from(src[k as usize]);
             }
             let peak = col.iter().fold(0f64, |m, v| m.max(v.abs()));
-            let first = idx.len();
+            kept.clear();
             if peak > 0.0 {
                 let cut = opts.threshold * peak;
                 for (c, chunk) in col.chunks_exact(CH).enumerate() {
                     if chunk.iter().any(|v| v.abs() > cut) {
-                        idx.push(c as u16);
+                        kept.push(c as u16);
                     }
                 }
             }
-            let kept = &idx[first..];
             let m = kept
                 .iter()
                 .flat_map(|&c| &col[usize::from(c) * CH..(usize::from(c) + 1) * CH])
                 .fold(0f64, |m, v| m.max(v.abs()));
             let scale = if m > 0.0 { m / 32767.0 } else { 1.0 };
-            for &c in kept {
-                for &v in &col[usize::from(c) * CH..(usize::from(c) + 1) * CH] {
-                    q.push((v / scale).round_ties_even().clamp(-32767.0, 32767.0) as i16);
+            for &c in &kept {
+                let w: [i16; CH] = std::array::from_fn(|l| {
+                    let v = col[usize::from(c) * CH + l] / scale;
+                    v.round_ties_even().clamp(-32767.0, 32767.0) as i16
+                });
+                if w.iter().all(|v| v.unsigned_abs() <= 127) {
+                    idx8.push(c);
+                    q8.extend(w.iter().map(|&v| v as i8));
+                } else {
+                    idx.push(c);
+                    q.extend_from_slice(&w);
                 }
             }
             scales.push(scale as f32);
             ofs.push(idx.len() as u32);
+            ofs8.push(idx8.len() as u32);
         }
         let mut vals = vec![Line([0; 32]); q.len().div_ceil(32)];
         for (line, src) in vals.iter_mut().zip(q.chunks(32)) {
+            line.0[..src.len()].copy_from_slice(src);
+        }
+        let mut vals8 = vec![Line8([0; 64]); q8.len().div_ceil(64)];
+        for (line, src) in vals8.iter_mut().zip(q8.chunks(64)) {
             line.0[..src.len()].copy_from_slice(src);
         }
         Self::from_data(Arc::new(Data {
@@ -268,6 +300,9 @@ impl FactoredMvm {
             ofs,
             idx,
             vals,
+            ofs8,
+            idx8,
+            vals8,
             scales,
             ginv: ginv.to_vec(),
             ginv_precision: opts.ginv_precision,
@@ -360,41 +395,25 @@ impl FactoredMvm {
 
     /// `y_j = scale_j * sum over the chunks of j of w . sp[chunk]`, for every actuator.
     fn sparse_dots(&self, sp: &[f32], y: &mut [f32]) {
-        let vals = flat(&self.data.vals);
-        match self.data.isa {
+        let d = &self.data;
+        let ch = Chunks {
+            ofs: &d.ofs,
+            idx: &d.idx,
+            vals: flat(&d.vals),
+            ofs8: &d.ofs8,
+            idx8: &d.idx8,
+            vals8: flat8(&d.vals8),
+            scales: &d.scales,
+        };
+        match d.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the ISA was checked in `new`; the chunk indices are below
-            // `sp.len() / 16` and `vals` holds 16 values per chunk (checked by construction).
-            Isa::Avx512 | Isa::Avx512Vnni => unsafe {
-                dots_avx512(
-                    &self.data.ofs,
-                    &self.data.idx,
-                    vals,
-                    sp,
-                    &self.data.scales,
-                    y,
-                )
-            },
+            // `sp.len() / 16` and the value buffers hold 16 values per chunk (by construction).
+            Isa::Avx512 | Isa::Avx512Vnni => unsafe { dots_avx512(&ch, sp, y) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            Isa::Avx2 => unsafe {
-                dots_avx2(
-                    &self.data.ofs,
-                    &self.data.idx,
-                    vals,
-                    sp,
-                    &self.data.scales,
-                    y,
-                )
-            },
-            _ => dots_portable(
-                &self.data.ofs,
-                &self.data.idx,
-                vals,
-                sp,
-                &self.data.scales,
-                y,
-            ),
+            Isa::Avx2 => unsafe { dots_avx2(&ch, sp, y) },
+            _ => dots_portable(&ch, sp, y),
         }
     }
 
@@ -412,11 +431,19 @@ impl FactoredMvm {
     }
     /// Fraction of the entries of `A` stored (whole chunks).
     pub fn stored_fraction(&self) -> f64 {
-        (self.data.idx.len() * CH) as f64 / (self.data.n_act * self.data.n_meas) as f64
+        ((self.data.idx.len() + self.data.idx8.len()) * CH) as f64
+            / (self.data.n_act * self.data.n_meas) as f64
+    }
+    /// Fraction of the stored chunks kept as int8.
+    pub fn int8_fraction(&self) -> f64 {
+        let n8 = self.data.idx8.len();
+        n8 as f64 / (self.data.idx.len() + n8).max(1) as f64
     }
     /// Bytes read per call from the stored matrices (sparse `A`, chunk indices, `G^-1`).
     pub fn weight_bytes(&self) -> usize {
-        self.data.idx.len() * (2 * CH + 2) + self.ginv.weight_bytes()
+        self.data.idx.len() * (2 * CH + 2)
+            + self.data.idx8.len() * (CH + 2)
+            + self.ginv.weight_bytes()
     }
 }
 
@@ -451,19 +478,44 @@ fn flat(v: &[Line]) -> &[i16] {
     unsafe { std::slice::from_raw_parts(v.as_ptr() as *const i16, v.len() * 32) }
 }
 
+fn flat8(v: &[Line8]) -> &[i8] {
+    // SAFETY: `Line8` is `repr(C)` of 64 i8 (64 bytes, align 64).
+    unsafe { std::slice::from_raw_parts(v.as_ptr() as *const i8, v.len() * 64) }
+}
+
 fn flat_mut(v: &mut [FLine]) -> &mut [f32] {
     // SAFETY: `FLine` is `repr(C)` of 16 f32 (64 bytes, align 64), uniquely borrowed.
     unsafe { std::slice::from_raw_parts_mut(v.as_mut_ptr() as *mut f32, v.len() * 16) }
 }
 
+/// The stored sparse `A` as the kernels read it (see [`Data`]).
+struct Chunks<'a> {
+    ofs: &'a [u32],
+    idx: &'a [u16],
+    vals: &'a [i16],
+    ofs8: &'a [u32],
+    idx8: &'a [u16],
+    vals8: &'a [i8],
+    scales: &'a [f32],
+}
+
 /// The reference kernel (the canonical order of the module docs).
-fn dots_portable(ofs: &[u32], idx: &[u16], vals: &[i16], sp: &[f32], sc: &[f32], y: &mut [f32]) {
+fn dots_portable(ch: &Chunks<'_>, sp: &[f32], y: &mut [f32]) {
     for (j, o) in y.iter_mut().enumerate() {
-        let (c0, c1) = (ofs[j] as usize, ofs[j + 1] as usize);
         let mut acc = [[0f32; CH]; NACC];
+        let (c0, c1) = (ch.ofs[j] as usize, ch.ofs[j + 1] as usize);
         for k in c0..c1 {
-            let x = &sp[usize::from(idx[k]) * CH..][..CH];
-            let w = &vals[k * CH..][..CH];
+            let x = &sp[usize::from(ch.idx[k]) * CH..][..CH];
+            let w = &ch.vals[k * CH..][..CH];
+            let a = &mut acc[(k - c0) % NACC];
+            for l in 0..CH {
+                a[l] = f32::from(w[l]).mul_add(x[l], a[l]);
+            }
+        }
+        let (c0, c1) = (ch.ofs8[j] as usize, ch.ofs8[j + 1] as usize);
+        for k in c0..c1 {
+            let x = &sp[usize::from(ch.idx8[k]) * CH..][..CH];
+            let w = &ch.vals8[k * CH..][..CH];
             let a = &mut acc[(k - c0) % NACC];
             for l in 0..CH {
                 a[l] = f32::from(w[l]).mul_add(x[l], a[l]);
@@ -473,76 +525,107 @@ fn dots_portable(ofs: &[u32], idx: &[u16], vals: &[i16], sp: &[f32], sc: &[f32],
         for l in 0..CH {
             t[l] = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
         }
-        *o = tree16(&t) * sc[j];
+        *o = tree16(&t) * ch.scales[j];
     }
 }
 
 /// # Safety
-/// AVX-512F/BW; `idx[k] < sp.len() / 16` and `vals.len() >= 16 idx.len()`; `ofs` has
-/// `y.len() + 1` non-decreasing entries up to `idx.len()`.
+/// AVX-512F/BW; every index below `sp.len() / 16`; 16 values per chunk in `vals` / `vals8`;
+/// `ofs` and `ofs8` have `y.len() + 1` non-decreasing entries up to `idx.len()` /
+/// `idx8.len()`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn dots_avx512(
-    ofs: &[u32],
-    idx: &[u16],
-    vals: &[i16],
-    sp: &[f32],
-    sc: &[f32],
-    y: &mut [f32],
-) {
+unsafe fn dots_avx512(ch: &Chunks<'_>, sp: &[f32], y: &mut [f32]) {
     let spp = sp.as_ptr();
-    let ip = idx.as_ptr();
-    let vp = vals.as_ptr();
-    // One chunk into accumulator `$a`.
+    let (ip, ip8) = (ch.idx.as_ptr(), ch.idx8.as_ptr());
+    let (vp, vp8) = (ch.vals.as_ptr(), ch.vals8.as_ptr());
+    // One chunk into accumulator `$a`: `$w` loads its 16 weights as int32.
     macro_rules! step {
-        ($a:ident, $k:expr) => {{
+        ($a:ident, $ip:ident, $k:expr, $w:expr) => {{
             let k: usize = $k;
             // A volatile (scalar) index load: LLVM otherwise gathers four indices into a
-            // vector and extracts them with `vpextrd`, which competes with the int16 widening
-            // for port 5.
-            let x = _mm512_load_ps(spp.add(usize::from(ip.add(k).read_volatile()) * CH));
-            let w = _mm512_cvtepi32_ps(_mm512_cvtepi16_epi32(_mm256_load_si256(
-                vp.add(k * CH) as *const __m256i
-            )));
-            $a = _mm512_fmadd_ps(w, x, $a);
+            // vector and extracts them with `vpextrd`, which competes with the widening for
+            // port 5.
+            let x = _mm512_load_ps(spp.add(usize::from($ip.add(k).read_volatile()) * CH));
+            $a = _mm512_fmadd_ps(_mm512_cvtepi32_ps($w(k)), x, $a);
         }};
     }
+    // SAFETY (both): the caller's contract; int16 chunks are 32-byte aligned, int8 ones
+    // 16-byte aligned (64-byte aligned buffers).
+    let w16 = |k: usize| unsafe {
+        _mm512_cvtepi16_epi32(_mm256_load_si256(vp.add(k * CH) as *const __m256i))
+    };
+    let w8 = |k: usize| unsafe {
+        _mm512_cvtepi8_epi32(_mm_load_si128(vp8.add(k * CH) as *const __m128i))
+    };
+    // All of one kind of chunk of an actuator into `a0..a3` (`$pf`: prefetch for 4 chunks).
+    macro_rules! run {
+        ($a0:ident, $a1:ident, $a2:ident, $a3:ident, $ip:ident, $w:ident, $c0:expr, $c1:expr, $pf:expr) => {{
+            let (c0, c1): (usize, usize) = ($c0, $c1);
+            let mut k = c0;
+            while k + NACC <= c1 {
+                $pf(k);
+                step!($a0, $ip, k, $w);
+                step!($a1, $ip, k + 1, $w);
+                step!($a2, $ip, k + 2, $w);
+                step!($a3, $ip, k + 3, $w);
+                k += NACC;
+            }
+            if k < c1 {
+                step!($a0, $ip, k, $w);
+            }
+            if k + 1 < c1 {
+                step!($a1, $ip, k + 1, $w);
+            }
+            if k + 2 < c1 {
+                step!($a2, $ip, k + 2, $w);
+            }
+        }};
+    }
+    let pf16 = |k: usize| {
+        let pf = vp.wrapping_add((k + PF_CHUNKS) * CH) as *const i8;
+        _mm_prefetch::<_MM_HINT_T0>(pf);
+        _mm_prefetch::<_MM_HINT_T0>(pf.wrapping_add(64));
+    };
+    let pf8 = |k: usize| {
+        _mm_prefetch::<_MM_HINT_T0>(vp8.wrapping_add((k + 2 * PF_CHUNKS) * CH));
+    };
     for (j, o) in y.iter_mut().enumerate() {
-        let (c0, c1) = (ofs[j] as usize, ofs[j + 1] as usize);
         let mut a0 = _mm512_setzero_ps();
         let mut a1 = _mm512_setzero_ps();
         let mut a2 = _mm512_setzero_ps();
         let mut a3 = _mm512_setzero_ps();
-        let mut k = c0;
-        // SAFETY (all loads): the caller's contract; `vals` chunks are 32-byte aligned (the
-        // buffer is 64-byte aligned and a chunk is 32 bytes).
+        // SAFETY: the caller's contract.
         unsafe {
-            while k + NACC <= c1 {
-                let pf = vp.wrapping_add((k + PF_CHUNKS) * CH) as *const i8;
-                _mm_prefetch::<_MM_HINT_T0>(pf);
-                _mm_prefetch::<_MM_HINT_T0>(pf.wrapping_add(64));
-                step!(a0, k);
-                step!(a1, k + 1);
-                step!(a2, k + 2);
-                step!(a3, k + 3);
-                k += NACC;
-            }
-            if k < c1 {
-                step!(a0, k);
-            }
-            if k + 1 < c1 {
-                step!(a1, k + 1);
-            }
-            if k + 2 < c1 {
-                step!(a2, k + 2);
-            }
+            run!(
+                a0,
+                a1,
+                a2,
+                a3,
+                ip,
+                w16,
+                ch.ofs[j] as usize,
+                ch.ofs[j + 1] as usize,
+                pf16
+            );
+            run!(
+                a0,
+                a1,
+                a2,
+                a3,
+                ip8,
+                w8,
+                ch.ofs8[j] as usize,
+                ch.ofs8[j + 1] as usize,
+                pf8
+            );
         }
         let t = _mm512_add_ps(_mm512_add_ps(a0, a1), _mm512_add_ps(a2, a3));
         let u = _mm256_add_ps(
             _mm512_castps512_ps256(t),
             _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(t))),
         );
-        *o = reduce8(u) * sc[j];
+        *o = reduce8(u) * ch.scales[j];
     }
 }
 
@@ -550,21 +633,19 @@ unsafe fn dots_avx512(
 /// AVX2 and FMA; as [`dots_avx512`].
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn dots_avx2(ofs: &[u32], idx: &[u16], vals: &[i16], sp: &[f32], sc: &[f32], y: &mut [f32]) {
+unsafe fn dots_avx2(ch: &Chunks<'_>, sp: &[f32], y: &mut [f32]) {
     let spp = sp.as_ptr();
-    let ip = idx.as_ptr();
-    let vp = vals.as_ptr();
     for (j, o) in y.iter_mut().enumerate() {
-        let (c0, c1) = (ofs[j] as usize, ofs[j + 1] as usize);
         // Accumulator a: lanes 0..8 in lo[a], 8..16 in hi[a].
         let mut lo = [_mm256_setzero_ps(); NACC];
         let mut hi = [_mm256_setzero_ps(); NACC];
+        let (c0, c1) = (ch.ofs[j] as usize, ch.ofs[j + 1] as usize);
         for k in c0..c1 {
             let a = (k - c0) % NACC;
             // SAFETY: the caller's contract.
             unsafe {
-                let x = spp.add(usize::from(*ip.add(k)) * CH);
-                let w = vp.add(k * CH);
+                let x = spp.add(usize::from(*ch.idx.as_ptr().add(k)) * CH);
+                let w = ch.vals.as_ptr().add(k * CH);
                 let wl =
                     _mm256_cvtepi32_ps(_mm256_cvtepi16_epi32(_mm_load_si128(w as *const __m128i)));
                 let wh = _mm256_cvtepi32_ps(_mm256_cvtepi16_epi32(_mm_load_si128(
@@ -574,9 +655,22 @@ unsafe fn dots_avx2(ofs: &[u32], idx: &[u16], vals: &[i16], sp: &[f32], sc: &[f3
                 hi[a] = _mm256_fmadd_ps(wh, _mm256_loadu_ps(x.add(8)), hi[a]);
             }
         }
+        let (c0, c1) = (ch.ofs8[j] as usize, ch.ofs8[j + 1] as usize);
+        for k in c0..c1 {
+            let a = (k - c0) % NACC;
+            // SAFETY: the caller's contract.
+            unsafe {
+                let x = spp.add(usize::from(*ch.idx8.as_ptr().add(k)) * CH);
+                let w = _mm_load_si128(ch.vals8.as_ptr().add(k * CH) as *const __m128i);
+                let wl = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(w));
+                let wh = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_srli_si128::<8>(w)));
+                lo[a] = _mm256_fmadd_ps(wl, _mm256_loadu_ps(x), lo[a]);
+                hi[a] = _mm256_fmadd_ps(wh, _mm256_loadu_ps(x.add(8)), hi[a]);
+            }
+        }
         let tl = _mm256_add_ps(_mm256_add_ps(lo[0], lo[1]), _mm256_add_ps(lo[2], lo[3]));
         let th = _mm256_add_ps(_mm256_add_ps(hi[0], hi[1]), _mm256_add_ps(hi[2], hi[3]));
-        *o = reduce8(_mm256_add_ps(tl, th)) * sc[j];
+        *o = reduce8(_mm256_add_ps(tl, th)) * ch.scales[j];
     }
 }
 
@@ -703,10 +797,66 @@ mod tests {
             },
         )
         .unwrap();
-        assert_eq!(f.data.idx.len(), n_act * n_meas.div_ceil(CH));
+        assert_eq!(
+            f.data.idx.len() + f.data.idx8.len(),
+            n_act * n_meas.div_ceil(CH)
+        );
         let mut out = vec![0f32; n_act];
         f.apply(&s, &mut out).unwrap();
         assert!(rel(&out, &want) < 2e-4);
+    }
+
+    /// The int8 chunks lose nothing: every stored entry, int16 or int8, is the int16
+    /// quantisation `round(A_ij / scale_j)` of the module docs, and each int8 chunk is one whose
+    /// int16 values all fit in -127..=127 (every int16 chunk has one that does not).
+    #[test]
+    fn int8_chunks_hold_the_int16_values() {
+        let (n_meas, n_act) = (1003, 40);
+        let (a, ginv) = problem(n_meas, n_act);
+        let f =
+            FactoredMvm::new(&a, n_meas, n_act, &ginv, None, FactoredOptions::default()).unwrap();
+        let d = &f.data;
+        let frac = f.int8_fraction();
+        assert!(frac > 0.1 && frac < 0.9, "int8 fraction {frac}");
+        let (v16, v8) = (flat(&d.vals), flat8(&d.vals8));
+        for j in 0..n_act {
+            // The scale as `new` computes it: the largest stored magnitude / 32767, in f64.
+            let stored = d.idx[d.ofs[j] as usize..d.ofs[j + 1] as usize]
+                .iter()
+                .chain(&d.idx8[d.ofs8[j] as usize..d.ofs8[j + 1] as usize]);
+            let peak = stored
+                .flat_map(|&c| (0..CH).map(move |l| usize::from(c) * CH + l))
+                .filter(|&i| i < n_meas)
+                .fold(0f64, |m, i| m.max(f64::from(a[j * n_meas + i]).abs()));
+            let sc = peak / 32767.0;
+            assert_eq!(sc as f32, d.scales[j]);
+            let want = |c: u16, l: usize| {
+                let v = f64::from(a[j * n_meas + usize::from(c) * CH + l]);
+                (v / sc).round_ties_even() as i32
+            };
+            let mut seen = std::collections::BTreeSet::new();
+            for k in d.ofs[j] as usize..d.ofs[j + 1] as usize {
+                let c = d.idx[k];
+                assert!(seen.insert(c));
+                let w = &v16[k * CH..(k + 1) * CH];
+                for (l, &q) in w.iter().enumerate() {
+                    // The padding past n_meas is stored as 0.
+                    if usize::from(c) * CH + l < n_meas {
+                        assert_eq!(i32::from(q), want(c, l), "int16 {j} {c} {l}");
+                    }
+                }
+                assert!(w.iter().any(|v| v.unsigned_abs() > 127));
+            }
+            for k in d.ofs8[j] as usize..d.ofs8[j + 1] as usize {
+                let c = d.idx8[k];
+                assert!(seen.insert(c), "chunk {c} of actuator {j} stored twice");
+                for l in 0..CH {
+                    if usize::from(c) * CH + l < n_meas {
+                        assert_eq!(i32::from(v8[k * CH + l]), want(c, l), "int8 {j} {c} {l}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
