@@ -32,6 +32,14 @@ and reloaded at ``precision="fp32"``, ``"int16"`` and ``"int16-factored"``; ms p
 the slope of the wall time between two iteration counts (``--iterations`` and a third of it),
 so the fixed cost of a call (atmosphere creation, workspaces) is not counted.
 
+Side by side: after hcipy's warm-up, the timed part runs in ``--rounds`` rounds (default 5).
+A round times ``--hcipy-iterations / --rounds`` hcipy iterations, then one call of each
+iteration count for each nlwfs precision. The speed-up of a round is hcipy's median iteration
+time in that round over the nlwfs slope measured right after it. The table gives the median of
+the rounds' speed-ups and their range, so a change in the machine's speed during the run hits
+both loops alike. The ms/iter columns are medians over all hcipy iterations and the median of
+the rounds' slopes.
+
 Thread pools (OMP, MKL, OpenBLAS, numexpr, rayon) are set to 1 before numpy, nlwfs or hcipy are
 imported. The Strehl of each loop is reported over its last 100 iterations and over the
 window of hcipy's last 100 (the same loop age). The two loops use different turbulence
@@ -42,7 +50,7 @@ Usage::
 
     python benchmarks/loop_vs_hcipy.py                          # r0 = 0.1 m, v = 5 m/s
     python benchmarks/loop_vs_hcipy.py --r0 0.2 --wind 10 --json loop_vs_hcipy.json
-    python benchmarks/loop_vs_hcipy.py --iterations 900 --hcipy-iterations 200
+    python benchmarks/loop_vs_hcipy.py --iterations 900 --hcipy-iterations 200 --rounds 10
 """
 
 from __future__ import annotations
@@ -244,15 +252,9 @@ def hcipy_checks(loop: HcipyLoop, sim: nlwfs.Simulator, mvm: nlwfs.Mvm) -> dict[
     }
 
 
-def run_hcipy(loop: HcipyLoop, warmup: int, iterations: int) -> dict[str, Any]:
-    strehl, times = [], []
-    for k in range(warmup + iterations):
-        s, ts = loop.step()
-        strehl.append(s)
-        if k >= warmup:
-            times.append(ts)
-        if (k + 1) % 25 == 0:
-            log(f"  hcipy iteration {k + 1}/{warmup + iterations}, Strehl {100 * s:.1f} %")
+def hcipy_summary(
+    loop: HcipyLoop, strehl: list[float], times: list[list[float]], warmup: int
+) -> dict[str, Any]:
     t = np.array(times)
     tot = t.sum(axis=1)
     st = np.array(strehl)
@@ -263,7 +265,7 @@ def run_hcipy(loop: HcipyLoop, warmup: int, iterations: int) -> dict[str, Any]:
         "total_mean_ms": 1e3 * float(np.mean(tot)),
         "total_p90_ms": 1e3 * float(np.percentile(tot, 90)),
         "warmup": warmup,
-        "iterations": iterations,
+        "iterations": len(times),
         "strehl": st.tolist(),
         "strehl_last100_pct": 100 * float(st[-100:].mean()),
         "last": min(100, st.size),
@@ -271,35 +273,60 @@ def run_hcipy(loop: HcipyLoop, warmup: int, iterations: int) -> dict[str, Any]:
     }
 
 
+def hcipy_steps(
+    loop: HcipyLoop, n: int, strehl: list[float], times: list[list[float]] | None
+) -> None:
+    """``n`` hcipy iterations; their Strehls appended to ``strehl`` and, unless ``times`` is
+    None, their stage times to ``times``."""
+    for _ in range(n):
+        s, ts = loop.step()
+        strehl.append(s)
+        if times is not None:
+            times.append(ts)
+        if len(strehl) % 25 == 0:
+            log(f"  hcipy iteration {len(strehl)}, Strehl {100 * s:.1f} %")
+
+
 # ----------------------------------------------------------------------------- nlwfs loop
 
 
-def run_nlwfs(
-    cfg: nlwfs.Config, mvm: nlwfs.Mvm, iterations: int, repeats: int, window: tuple[int, int]
+def nlwfs_walls(
+    cfg: nlwfs.Config, mvm: nlwfs.Mvm, counts: tuple[int, int], flip: bool
+) -> tuple[dict[int, float], Any]:
+    """One timed ``closed_loop`` call per iteration count (in reverse order when ``flip``, so
+    that a drift in load hits both counts alike over the rounds); the walls and the result of
+    the longer call."""
+    walls, res = {}, None
+    for n in counts[::-1] if flip else counts:
+        c = cfg.replace(iterations=n)
+        t = time.perf_counter()
+        r = nlwfs.closed_loop(c, mvm, runs=1, seed=0, progress=False)
+        walls[n] = time.perf_counter() - t
+        if n == counts[1]:
+            res = r
+    return walls, res
+
+
+def nlwfs_summary(
+    mvm: nlwfs.Mvm,
+    counts: tuple[int, int],
+    walls: list[dict[int, float]],
+    res: Any,
+    window: tuple[int, int],
 ) -> dict[str, Any]:
-    """ms per iteration as the slope of wall time between two iteration counts; the Strehl
-    over the last 100 iterations and over ``window`` (hcipy's last 100, for a like-for-like
-    look at a loop of the same age)."""
-    counts = (max(1, iterations // 3), iterations)
-    walls: dict[int, list[float]] = {n: [] for n in counts}
-    res = None
-    for _ in range(repeats):
-        for n in counts:  # interleaved, so that load changes hit both counts alike
-            c = cfg.replace(iterations=n)
-            t = time.perf_counter()
-            r = nlwfs.closed_loop(c, mvm, runs=1, seed=0, progress=False)
-            walls[n].append(time.perf_counter() - t)
-            if n == iterations:
-                res = r
-    assert res is not None
+    """ms per iteration: the median over the rounds of the slope of wall time between the two
+    iteration counts; the Strehl over the last 100 iterations and over ``window`` (hcipy's
+    last 100, for a like-for-like look at a loop of the same age)."""
     lo, hi = counts
-    w_lo, w_hi = float(np.min(walls[lo])), float(np.min(walls[hi]))
-    slope = (w_hi - w_lo) / (hi - lo)
+    slopes = [(w[hi] - w[lo]) / (hi - lo) for w in walls]
+    slope = float(np.median(slopes))
+    w_hi = float(np.median([w[hi] for w in walls]))
     st = res.strehl[0]
     return {
         "precision": mvm.precision,
         "counts": list(counts),
-        "wall_s": {str(n): walls[n] for n in counts},
+        "wall_s": {str(n): [w[n] for w in walls] for n in counts},
+        "round_ms_per_iteration": [1e3 * x for x in slopes],
         "ms_per_iteration": 1e3 * slope,
         "fixed_cost_ms": 1e3 * (w_hi - slope * hi),
         "ms_per_iteration_plain": 1e3 * w_hi / hi,
@@ -327,14 +354,19 @@ def main() -> None:
         default=100,
         help="untimed first hcipy iterations (the loop takes ~70 to close)",
     )
-    ap.add_argument("--repeats", type=int, default=3, help="nlwfs calls per iteration count")
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=5,
+        help="rounds of (hcipy iterations, nlwfs calls) for the side-by-side speed-up",
+    )
     ap.add_argument("--r0", type=float, default=0.1, help="r0 at 550 nm (m)")
     ap.add_argument("--wind", type=float, default=None, help="wind speed (m/s; preset: 5)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results here")
     args = ap.parse_args()
-    if args.iterations < 6 or args.hcipy_iterations < 1:
-        ap.error("--iterations must be >= 6 and --hcipy-iterations >= 1")
+    if args.iterations < 6 or args.rounds < 1 or args.hcipy_iterations < args.rounds:
+        ap.error("--iterations must be >= 6, --rounds >= 1 and --hcipy-iterations >= --rounds")
 
     import hcipy
 
@@ -361,23 +393,43 @@ def main() -> None:
     )
     checks = hcipy_checks(loop, sim, mvm)
     log(f"  checks: {checks}")
-    log(f"hcipy loop: {args.hcipy_warmup} + {args.hcipy_iterations} iterations")
-    hc = run_hcipy(loop, args.hcipy_warmup, args.hcipy_iterations)
+    log(f"hcipy loop: {args.hcipy_warmup} warm-up iterations")
+    hc_strehl: list[float] = []
+    hc_times: list[list[float]] = []
+    hcipy_steps(loop, args.hcipy_warmup, hc_strehl, None)
 
-    # -- nlwfs ----------------------------------------------------------------------------------
+    # -- side by side: rounds of hcipy iterations and nlwfs calls ---------------------------------
     n_hc = args.hcipy_warmup + args.hcipy_iterations
     window = (max(0, n_hc - 100), n_hc)
-    nl: dict[str, dict[str, Any]] = {}
+    counts = (max(1, args.iterations // 3), args.iterations)
+    precs = ("fp32", "int16", "int16-factored")
+    per_round = [args.hcipy_iterations // args.rounds] * args.rounds
+    per_round[-1] += args.hcipy_iterations - sum(per_round)
+    hc_round_ms: list[float] = []
+    walls: dict[str, list[dict[int, float]]] = {p: [] for p in precs}
+    last: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "mvm.safetensors")
         mvm.save(path)
-        for prec in ("fp32", "int16", "int16-factored"):
-            m = nlwfs.Mvm.load(path, precision=prec, threads=1)
+        mvms = {p: nlwfs.Mvm.load(path, precision=p, threads=1) for p in precs}
+        for k, n_k in enumerate(per_round):
             log(
-                f"nlwfs loop, {prec}: {args.repeats} x ({args.iterations // 3}, "
-                f"{args.iterations}) iterations"
+                f"round {k + 1}/{args.rounds}: {n_k} hcipy iterations, then nlwfs "
+                f"({counts[0]}, {counts[1]}) iterations at each precision"
             )
-            nl[prec] = run_nlwfs(cfg, m, args.iterations, args.repeats, window)
+            first = len(hc_times)
+            hcipy_steps(loop, n_k, hc_strehl, hc_times)
+            hc_round_ms.append(1e3 * float(np.median(np.sum(hc_times[first:], axis=1))))
+            for p in precs:
+                w, last[p] = nlwfs_walls(cfg, mvms[p], counts, flip=k % 2 == 1)
+                walls[p].append(w)
+        hc = hcipy_summary(loop, hc_strehl, hc_times, args.hcipy_warmup)
+        hc["round_total_median_ms"] = hc_round_ms
+        nl = {p: nlwfs_summary(mvms[p], counts, walls[p], last[p], window) for p in precs}
+    for v in nl.values():
+        r = [h / t for h, t in zip(hc_round_ms, v["round_ms_per_iteration"], strict=True)]
+        v["round_speedup"] = r
+        v["speedup_median"] = float(np.median(r))
     load_after = os.getloadavg()
     threads = int(nlwfs._native.num_threads())
 
@@ -425,11 +477,11 @@ def main() -> None:
     t_hc = hc["total_median_ms"]
     win = f"S% {window[0]}-{window[1]}"
     print(
-        f"{'loop':<{w}} {'ms/iter':>10} {'vs hcipy':>10} {'S% last100':>11} {win:>11} "
-        f"{'clipped':>8}"
+        f"{'loop':<{w}} {'ms/iter':>10} {'vs hcipy':>10} {'range':>13} {'S% last100':>11} "
+        f"{win:>11} {'clipped':>8}"
     )
     print(
-        f"{'hcipy + numpy':<{w}} {t_hc:>10.3f} {1.0:>10.1f} "
+        f"{'hcipy + numpy':<{w}} {t_hc:>10.3f} {1.0:>10.1f} {'':>13} "
         f"{hc['strehl_last100_pct']:>11.1f} {hc['strehl_last100_pct']:>11.1f} "
         f"{hc['clipped']:>8d}"
     )
@@ -437,17 +489,17 @@ def main() -> None:
         name = f"nlwfs closed_loop, {prec}"
         sw = v["strehl_window_pct"]
         sw_txt = "-" if sw is None else f"{sw:.1f}"
+        rng = f"{min(v['round_speedup']):.1f}-{max(v['round_speedup']):.1f}"
         print(
-            f"{name:<{w}} {v['ms_per_iteration']:>10.3f} {t_hc / v['ms_per_iteration']:>10.1f} "
-            f"{v['strehl_last100_pct']:>11.1f} {sw_txt:>11} {v['clipped']:>8d}"
+            f"{name:<{w}} {v['ms_per_iteration']:>10.3f} {v['speedup_median']:>10.1f} "
+            f"{rng:>13} {v['strehl_last100_pct']:>11.1f} {sw_txt:>11} {v['clipped']:>8d}"
         )
     print(
-        f"(hcipy: median per-iteration wall time; nlwfs: slope of the best-of-{args.repeats} wall "
-        f"time between {nl['fp32']['counts'][0]} and {nl['fp32']['counts'][1]} iterations, "
-        f"fixed cost per call {nl['fp32']['fixed_cost_ms']:.0f} ms (fp32); wall / iterations at "
-        f"{nl['fp32']['counts'][1]}: "
-        + ", ".join(f"{p} {v['ms_per_iteration_plain']:.3f}" for p, v in nl.items())
-        + " ms)"
+        f"(hcipy: median per-iteration wall time; nlwfs: median over {args.rounds} rounds of the "
+        f"slope of wall time between {counts[0]} and {counts[1]} iterations, fixed cost per "
+        f"call {nl['fp32']['fixed_cost_ms']:.0f} ms (fp32); vs hcipy: median and range of the "
+        f"rounds' speed-ups, each hcipy's median in the round over the nlwfs slope right after "
+        f"it; hcipy per round: " + ", ".join(f"{x:.1f}" for x in hc_round_ms) + " ms)"
     )
     print(
         f"(Strehl: mean over the last {hc['last']} iterations of hcipy's {hc['warmup']} + "
@@ -480,7 +532,7 @@ def main() -> None:
                 "dm_build_s": loop.t_dm_build_s,
             },
             "nlwfs": nl,
-            "speedup": {p: t_hc / v["ms_per_iteration"] for p, v in nl.items()},
+            "speedup": {p: v["speedup_median"] for p, v in nl.items()},
         }
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
