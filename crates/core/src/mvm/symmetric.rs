@@ -15,6 +15,9 @@ use crate::kernels::dispatched;
 
 /// Lanes per chunk.
 const L: usize = 16;
+/// Software prefetch distance of the AVX-512 kernel, in chunks (64 bytes each).
+#[cfg(target_arch = "x86_64")]
+const PF: usize = 32;
 
 /// A symmetric matrix in packed upper-triangular chunks (immutable; share it).
 #[derive(Debug, Clone)]
@@ -170,6 +173,8 @@ unsafe fn sym_rows_avx512(ofs: &[usize], vals: &[[f32; L]], x: &[[f32; L]], y: &
                 y.as_mut_ptr().add(c0) as *mut f32,
             );
             for (k, g) in row.iter().enumerate() {
+                // The stored chunks are one stream across rows: prefetch `PF` chunks ahead.
+                _mm_prefetch::<_MM_HINT_T0>(g.as_ptr().wrapping_add(PF * L) as *const i8);
                 let gv = _mm512_loadu_ps(g.as_ptr());
                 let xv = _mm512_loadu_ps(xp.add(k * L));
                 acc[k % 4] = _mm512_fmadd_ps(gv, xv, acc[k % 4]);
