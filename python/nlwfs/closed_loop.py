@@ -120,11 +120,11 @@ def closed_loop(
     An MVM runs at the precision it was loaded with. For sweeps, ``Mvm.load(path,
     precision="int16-factored")`` (or ``"int16"``) gives the same Strehl: paired runs
     (``benchmarks/loop_precision.py``: 12 runs, 600 iterations, last 300, v = 10 m/s) differ
-    from fp32 by +0.013 +- 0.010 (int16-factored) and +0.010 +- 0.006 (int16) percentage points
-    at r0 = 10 cm, -0.004 +- 0.002 and -0.001 +- 0.002 at 20 cm; ``"int8"`` by -1.18 +- 0.49
-    and -0.28 +- 0.07 (nlwfs 0.4.0, 2-core Sapphire Rapids VM, 2026-12-13).
-    ``benchmarks/loop_vs_hcipy.py`` times them per iteration on one core (there: fp32
-    2.25-2.44 ms, int16 1.81-2.17, int16-factored 1.24-1.57).
+    from fp32 by +0.012 +- 0.008 (int16-factored) and +0.001 +- 0.007 (int16) percentage points
+    at r0 = 10 cm, -0.006 +- 0.002 and -0.001 +- 0.002 at 20 cm; ``"int8"`` by -1.19 +- 0.50
+    and -0.28 +- 0.07 (nlwfs 0.5.1, 2-core Sapphire Rapids VM, 2026-12-14).
+    ``benchmarks/loop_vs_hcipy.py`` times them per iteration on one core (nlwfs 0.5.1, same
+    machine, busy period: fp32 1.87-1.92 ms, int16 1.38-1.43, int16-factored 1.15-1.17).
     """
     if not isinstance(config, Config):
         raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")

@@ -558,7 +558,8 @@ _REC_CACHE: dict[str, Any] = {}
 
 #: The precision at which the closed-loop tasks apply every MVM (alone and in CNN+MVM), unless a
 #: spec names its own ``"precision"``: ``int16-factored`` gives the fp32 Strehl in paired runs
-#: (``benchmarks/loop_precision.py``, ``benchmarks/results/loop_precision_2026-12-14.txt``) and
+#: (``benchmarks/loop_precision.py``, ``benchmarks/results/loop_precision_2026-12-14_v0.5.1.txt``)
+#: and
 #: is the fastest MVM per call (``examples/mvm_factored.rs``).
 LOOP_MVM_PRECISION = "int16-factored"
 
