@@ -52,7 +52,7 @@ pub use calibrate::{
 };
 pub use factored::{y_column_major_order, FactoredMvm, FactoredOptions};
 pub use kernels::{BlockClaims, FastMvm, FastMvmOptions, Isa, Precision};
-pub use worker::MvmWorker;
+pub use worker::{MvmHelper, MvmWorker};
 
 use crate::config::SimConfig;
 use crate::error::{Error, Result};

@@ -19,7 +19,7 @@
 use std::sync::Arc;
 
 use crate::closed_loop::{LoopInput, Reconstructor};
-use crate::cnn::{CnnForward, CnnInt8Forward, CnnMode, CnnModel};
+use crate::cnn::{BlockRunner, CnnForward, CnnInt8Forward, CnnMode, CnnModel};
 use crate::error::{Error, Result};
 use crate::grid::Grid;
 use crate::mvm::{FactoredMvm, FastMvm, FastMvmOptions, MvmWorker, Precision as MvmPrecision};
@@ -321,9 +321,19 @@ enum Engine {
 
 impl Engine {
     fn forward(&mut self, input: &[f32], out: &mut [f32]) -> Result<()> {
+        self.forward_with(input, out, None)
+    }
+
+    /// The int8 network shares its fully connected layer through `runner` (fp32: not used).
+    fn forward_with(
+        &mut self,
+        input: &[f32],
+        out: &mut [f32],
+        runner: Option<&dyn BlockRunner>,
+    ) -> Result<()> {
         match self {
             Engine::Fp32(f) => f.forward(input, out),
-            Engine::Int8(f) => f.forward(input, out),
+            Engine::Int8(f) => f.forward_with(input, out, runner),
         }
     }
 }
@@ -409,8 +419,14 @@ impl RealtimeReconstructor {
             Mode::Cnn => self.cnn_forward(s, out),
             Mode::CnnMvm => {
                 let mut nl = std::mem::take(&mut self.cnn_out);
-                // With 2 threads the MVM's worker computes `R s` while this thread runs the CNN.
+                // With 2 threads the MVM's worker computes `R s` while this thread runs the CNN;
+                // the factored MVM's worker then takes blocks of the int8 CNN's fc as well.
                 let r = match (&mut self.mvm, &mut self.cnn) {
+                    (Some(MvmEngine::Worker(w)), Some(c)) => {
+                        let h = w.helper();
+                        w.apply_overlapped(vector, out, || c.forward_with(s, &mut nl, Some(&h)))
+                            .and_then(|r| r)
+                    }
                     (Some(m), Some(c)) => m
                         .apply_overlapped(vector, out, || c.forward(s, &mut nl))
                         .and_then(|r| r),
@@ -746,6 +762,63 @@ mod tests {
             .sum();
         let nrm: f32 = want_d.iter().map(|b| b * b).sum();
         assert!((e / nrm).sqrt() < 1e-3);
+    }
+
+    /// int8 CNN+MVM with the factored MVM: on 2 threads the worker computes the MVM and takes
+    /// blocks of the fc; the result has the bits of the 1-thread one, call after call.
+    #[test]
+    fn int8_cnn_mvm_shares_the_fc_with_the_worker_bit_identically() {
+        use crate::cnn::random_model_bytes_calibrated;
+        use crate::mvm::{simulator_interaction_matrix, FactoredOptions, Mvm};
+        let sim = Simulator::new(&small_config()).unwrap();
+        let (n, na, nm) = (
+            sim.output_pixels(),
+            sim.num_actuators(),
+            sim.num_measurements(),
+        );
+        let mvm = Mvm::with_alpha(simulator_interaction_matrix(&sim, 0.3).unwrap(), 0.1).unwrap();
+        let w = MvmWeights {
+            r: Arc::new(mvm.r_row_major()),
+            n_act: na,
+            n_meas: nm,
+            precision: MvmPrecision::F32,
+            factored: Some(Arc::new(
+                mvm.factored(None, FactoredOptions::default()).unwrap(),
+            )),
+        };
+        let bytes = random_model_bytes_calibrated(n, na, 4, CnnMode::CnnMvm, "h", 8).unwrap();
+        let cnn = Arc::new(CnnModel::from_bytes(&bytes, "test", None).unwrap());
+        let build = |threads| {
+            ReconstructorSpec::new(
+                n,
+                Some(cnn.clone()),
+                Some(w.clone()),
+                CnnPrecision::Int8,
+                threads,
+            )
+            .unwrap()
+            .build()
+            .unwrap()
+        };
+        let (mut r1, mut r2) = (build(1), build(2));
+        assert!(matches!(r2.mvm, Some(MvmEngine::Worker(_))));
+        let mut ws = sim.workspace();
+        let mut map = vec![0f32; sim.map_len()];
+        let (mut o1, mut o2) = (vec![0f32; na], vec![0f32; na]);
+        for k in 0..40 {
+            let c: Vec<f32> = random_matrix(1, na, 100 + k)
+                .iter()
+                .map(|v| 0.6 * v)
+                .collect();
+            sim.measure_into(&c, None, None, &mut ws, &mut map).unwrap();
+            r1.reconstruct(&map, &mut o1).unwrap();
+            r2.reconstruct(&map, &mut o2).unwrap();
+            assert_eq!(o1, o2, "frame {k}");
+            if k % 10 == 9 {
+                // Let the worker park: the caller then does everything.
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+        }
     }
 
     #[test]

@@ -536,6 +536,18 @@ impl CnnInt8Forward {
     /// differences) into `out` (`M` floats, the same units as [`CnnForward`](super::CnnForward)).
     /// No heap allocation. Wrong lengths or non-finite input are errors (`out` untouched).
     pub fn forward(&mut self, input: &[f32], out: &mut [f32]) -> Result<()> {
+        self.forward_with(input, out, None)
+    }
+
+    /// [`Self::forward`] with the fully connected layer run in blocks of [`FC_BLOCK_ROWS`] rows
+    /// through `runner` (which may share them with another thread). The same bits either way:
+    /// each row is one exact int32 dot product. No heap allocation.
+    pub fn forward_with(
+        &mut self,
+        input: &[f32],
+        out: &mut [f32],
+        runner: Option<&dyn BlockRunner>,
+    ) -> Result<()> {
         let n = self.n;
         if input.len() != IN_CHANNELS * n * n {
             return Err(Error::shape("cnn input", IN_CHANNELS * n * n, input.len()));
@@ -559,6 +571,7 @@ impl CnnInt8Forward {
             Int8Isa::Amx => unsafe { self.layers_amx() },
             _ => self.layers_portable(),
         }
+        self.fc(runner);
         let m = self.num_modes;
         let (acc1, acc2) = self.acc.split_at(m);
         let (sc1, sc2) = self.fc_scale.split_at(m);
@@ -595,6 +608,39 @@ impl CnnInt8Forward {
         }
     }
 
+    /// `acc = fc_w feat` (int32), in blocks of [`FC_BLOCK_ROWS`] rows through `runner` if
+    /// given, else in one go.
+    fn fc(&mut self, runner: Option<&dyn BlockRunner>) {
+        let isa = self.isa;
+        let kp = self.feat.len();
+        let rows = self.acc.len();
+        // One block of rows; `acc` is only written through disjoint row ranges.
+        let acc = SyncPtr(self.acc.as_mut_ptr());
+        let (w, x) = (&self.fc_w[..], &self.feat[..]);
+        let block = |r0: usize, r1: usize| {
+            let w = &w[r0 * kp..r1 * kp];
+            // SAFETY: `r0 .. r1` lies within `acc`, and the blocks of one call are disjoint.
+            let acc = unsafe { std::slice::from_raw_parts_mut(acc.get().add(r0), r1 - r0) };
+            match isa {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `with_options` only keeps an ISA the CPU supports.
+                Int8Isa::Avx512Vnni | Int8Isa::Amx => unsafe {
+                    super::int8_x86::fc_vnni(w, x, acc)
+                },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above.
+                Int8Isa::Avx2 => unsafe { super::int8_x86::fc_avx2(w, x, acc) },
+                _ => fc_portable(w, x, acc),
+            }
+        };
+        match runner {
+            Some(r) => r.run(rows.div_ceil(FC_BLOCK_ROWS), &|b| {
+                block(b * FC_BLOCK_ROWS, ((b + 1) * FC_BLOCK_ROWS).min(rows))
+            }),
+            None => block(0, rows),
+        }
+    }
+
     fn layers_portable(&mut self) {
         let n = self.n;
         let h = feature_size(n);
@@ -608,11 +654,6 @@ impl CnnInt8Forward {
         conv_portable::<G32>(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h);
         conv_portable::<G32>(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h);
         conv_portable::<G32>(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h);
-        self.head_and_fc_portable();
-    }
-
-    fn head_and_fc_portable(&mut self) {
-        let h = feature_size(self.n);
         head(
             &self.head_w,
             &self.head_bias,
@@ -621,13 +662,6 @@ impl CnnInt8Forward {
             h,
             &mut self.feat,
         );
-        let kp = self.feat.len();
-        for (r, acc) in self.acc.iter_mut().enumerate() {
-            let row = &self.fc_w[r * kp..(r + 1) * kp];
-            *acc = row.iter().zip(&self.feat).fold(0i32, |s, (&w, &x)| {
-                s.wrapping_add(i32::from(w) * i32::from(x))
-            });
-        }
     }
 
     /// # Safety
@@ -635,7 +669,7 @@ impl CnnInt8Forward {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn layers_avx2(&mut self) {
-        use super::int8_x86::{conv_avx2 as conv, fc_avx2};
+        use super::int8_x86::conv_avx2 as conv;
         let n = self.n;
         let h = feature_size(n);
         let np = n + 2;
@@ -656,7 +690,6 @@ impl CnnInt8Forward {
             h,
             &mut self.feat,
         );
-        fc_avx2(&self.fc_w, &self.feat, &mut self.acc);
     }
 
     /// # Safety
@@ -664,7 +697,7 @@ impl CnnInt8Forward {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     unsafe fn layers_vnni(&mut self) {
-        use super::int8_x86::{conv_vnni as conv, fc_vnni};
+        use super::int8_x86::conv_vnni as conv;
         let n = self.n;
         let h = feature_size(n);
         let np = n + 2;
@@ -685,10 +718,9 @@ impl CnnInt8Forward {
             h,
             &mut self.feat,
         );
-        fc_vnni(&self.fc_w, &self.feat, &mut self.acc);
     }
 
-    /// conv1 and fc as [`Self::layers_vnni`], conv2..conv5 on AMX tiles.
+    /// conv1 as [`Self::layers_vnni`], conv2..conv5 on AMX tiles (the fc: VNNI).
     ///
     /// # Safety
     /// [`Int8Isa::Amx`] must be available.
@@ -696,7 +728,7 @@ impl CnnInt8Forward {
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     unsafe fn layers_amx(&mut self) {
         use super::int8_amx::conv_amx as conv;
-        use super::int8_x86::{conv_vnni, fc_vnni};
+        use super::int8_x86::conv_vnni;
         let n = self.n;
         let h = feature_size(n);
         let np = n + 2;
@@ -721,7 +753,43 @@ impl CnnInt8Forward {
             h,
             &mut self.feat,
         );
-        fc_vnni(&self.fc_w, &self.feat, &mut self.acc);
+    }
+}
+
+/// Rows of the fully connected layer per block of [`CnnInt8Forward::forward_with`].
+pub const FC_BLOCK_ROWS: usize = 64;
+
+/// Runs blocks of work, possibly on several threads (e.g. [`crate::mvm::MvmHelper`]).
+pub trait BlockRunner {
+    /// Calls `f(b)` once for every `b < blocks`, in any order and on any of its threads, and
+    /// returns when all calls have returned.
+    fn run(&self, blocks: usize, f: &(dyn Fn(usize) + Sync));
+}
+
+/// A pointer that may be shared between the threads of a [`BlockRunner`] (each block writes
+/// its own part of the buffer).
+#[derive(Clone, Copy)]
+struct SyncPtr(*mut i32);
+// SAFETY: used only for disjoint writes by the blocks of one `run`, which returns after them.
+unsafe impl Sync for SyncPtr {}
+// SAFETY: as above.
+unsafe impl Send for SyncPtr {}
+
+impl SyncPtr {
+    /// The pointer (a method, so that closures capture the `Sync` wrapper, not its field).
+    fn get(self) -> *mut i32 {
+        self.0
+    }
+}
+
+/// The portable fc: `acc[r] = sum_j w[r][j] x[j]` (int32, exact).
+fn fc_portable(w: &[i8], x: &[u8], acc: &mut [i32]) {
+    let kp = x.len();
+    for (r, a) in acc.iter_mut().enumerate() {
+        let row = &w[r * kp..(r + 1) * kp];
+        *a = row.iter().zip(x).fold(0i32, |s, (&w, &x)| {
+            s.wrapping_add(i32::from(w) * i32::from(x))
+        });
     }
 }
 

@@ -461,3 +461,34 @@ fn int8_trained_model_accuracy() {
         );
     }
 }
+
+/// Runs the blocks in reverse order on scoped threads, several at once.
+struct ScopedReverse;
+
+impl BlockRunner for ScopedReverse {
+    fn run(&self, blocks: usize, f: &(dyn Fn(usize) + Sync)) {
+        std::thread::scope(|s| {
+            for b in (0..blocks).rev() {
+                s.spawn(move || f(b));
+            }
+        });
+    }
+}
+
+#[test]
+fn fc_in_blocks_on_other_threads_gives_the_same_bits() {
+    // 216 modes, two-term fc: 432 rows, 7 blocks of FC_BLOCK_ROWS (the last one partial).
+    let (n, m) = (32, 216);
+    let model = calibrated(n, m, 9);
+    let x = random_int8_test_input(n, 3);
+    for isa in available_isas() {
+        for opts in all_options() {
+            let mut f = CnnInt8Forward::with_options(&model, isa, opts).unwrap();
+            let (mut a, mut b) = (vec![0f32; m], vec![0f32; m]);
+            f.forward(&x, &mut a).unwrap();
+            f.forward_with(&x, &mut b, Some(&ScopedReverse)).unwrap();
+            assert_eq!(a, b, "{isa:?} {opts:?}");
+            assert!(a.iter().any(|&v| v != 0.0));
+        }
+    }
+}

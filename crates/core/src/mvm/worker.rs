@@ -8,10 +8,16 @@
 //! worker costs at most the one-thread time. The worker busy-waits for the next call for `spin`
 //! after each one (yielding now and then), then parks. No heap allocation, lock or thread
 //! spawn per call.
+//!
+//! While it spins between calls the worker also takes blocks of other work that the caller
+//! shares through an [`MvmHelper`] (the CNN's fully connected layer in CNN+MVM): the caller
+//! publishes the blocks, both threads claim them one at a time (one compare-exchange each), and
+//! [`MvmHelper`]'s `run` returns once every block is done and the worker has let go of the job.
 
 use super::factored::FactoredMvm;
+use crate::cnn::BlockRunner;
 use crate::error::{Error, Result};
-use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicU8, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicU8, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -35,6 +41,103 @@ struct Shared {
     sleeping: AtomicBool,
     stop: AtomicBool,
     spin: Duration,
+    /// The shared job of [`MvmHelper::run`]: the next unclaimed block, or [`NO_HELP`].
+    help_next: AtomicUsize,
+    /// Its number of blocks, blocks finished, and `*const &(dyn Fn(usize) + Sync)`.
+    help_blocks: AtomicUsize,
+    help_done: AtomicUsize,
+    help_job: AtomicPtr<()>,
+    /// Set by the worker while it may claim or run a block of a shared job.
+    helping: AtomicBool,
+}
+
+/// `help_next` when no job is shared.
+const NO_HELP: usize = usize::MAX;
+
+impl Shared {
+    /// Claims the next block of the shared job (`None`: none left, or no job).
+    fn claim_block(&self) -> Option<usize> {
+        let mut b = self.help_next.load(Ordering::SeqCst);
+        loop {
+            if b == NO_HELP || b >= self.help_blocks.load(Ordering::SeqCst) {
+                return None;
+            }
+            match self
+                .help_next
+                .compare_exchange_weak(b, b + 1, Ordering::SeqCst, Ordering::SeqCst)
+            {
+                Ok(_) => return Some(b),
+                Err(x) => b = x,
+            }
+        }
+    }
+
+    /// Worker side: runs blocks of the shared job while there are any.
+    fn help(&self) {
+        self.helping.store(true, Ordering::SeqCst);
+        while let Some(b) = self.claim_block() {
+            // SAFETY: the caller published `help_job` (a reference to its `&dyn Fn`, alive
+            // until its `run` returns) before `help_next`; a claimed block keeps it waiting for
+            // `help_done`, and after that it waits for `helping` to clear before returning.
+            let f = unsafe {
+                *(self.help_job.load(Ordering::SeqCst) as *const &(dyn Fn(usize) + Sync))
+            };
+            f(b);
+            self.help_done.fetch_add(1, Ordering::SeqCst);
+        }
+        self.helping.store(false, Ordering::SeqCst);
+    }
+}
+
+/// The caller's side of a worker's shared jobs: a [`BlockRunner`] whose blocks run on the
+/// calling thread and, while it is idle between MVM calls, on the worker. The same bits as
+/// running every block on one thread, whenever each block's result does not depend on the
+/// thread that computes it.
+pub struct MvmHelper {
+    shared: Arc<Shared>,
+}
+
+impl std::fmt::Debug for MvmHelper {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MvmHelper").finish_non_exhaustive()
+    }
+}
+
+impl BlockRunner for MvmHelper {
+    fn run(&self, blocks: usize, f: &(dyn Fn(usize) + Sync)) {
+        let sh = &*self.shared;
+        if blocks == 0 {
+            return;
+        }
+        // Only one run at a time per worker (another thread's run waits here).
+        while sh.help_next.load(Ordering::SeqCst) != NO_HELP
+            || sh
+                .help_blocks
+                .compare_exchange(0, blocks, Ordering::SeqCst, Ordering::SeqCst)
+                .is_err()
+        {
+            std::hint::spin_loop();
+        }
+        sh.help_job.store(
+            &f as *const &(dyn Fn(usize) + Sync) as *mut (),
+            Ordering::SeqCst,
+        );
+        sh.help_done.store(0, Ordering::SeqCst);
+        sh.help_next.store(0, Ordering::SeqCst);
+        while let Some(b) = sh.claim_block() {
+            f(b);
+            sh.help_done.fetch_add(1, Ordering::SeqCst);
+        }
+        while sh.help_done.load(Ordering::SeqCst) < blocks {
+            std::hint::spin_loop();
+        }
+        // Retire the job, then wait until the worker cannot be reading it.
+        sh.help_next.store(NO_HELP, Ordering::SeqCst);
+        while sh.helping.load(Ordering::SeqCst) {
+            std::hint::spin_loop();
+        }
+        sh.help_blocks.store(0, Ordering::SeqCst);
+    }
 }
 
 /// A [`FactoredMvm`] applied by a persistent worker thread (see the module docs).
@@ -66,6 +169,11 @@ impl MvmWorker {
             sleeping: AtomicBool::new(false),
             stop: AtomicBool::new(false),
             spin,
+            help_next: AtomicUsize::new(NO_HELP),
+            help_blocks: AtomicUsize::new(0),
+            help_done: AtomicUsize::new(0),
+            help_job: AtomicPtr::new(std::ptr::null_mut()),
+            helping: AtomicBool::new(false),
         });
         let sh = shared.clone();
         let handle = std::thread::Builder::new()
@@ -77,6 +185,14 @@ impl MvmWorker {
             handle: Some(handle),
             gen: 0,
         })
+    }
+
+    /// A handle through which the calling thread shares blocks of work with this worker (see
+    /// the module docs). No heap allocation.
+    pub fn helper(&self) -> MvmHelper {
+        MvmHelper {
+            shared: self.shared.clone(),
+        }
     }
 
     /// Actuators (outputs).
@@ -163,6 +279,10 @@ fn worker_loop(sh: &Shared) {
         loop {
             if sh.seq.load(Ordering::Acquire) != last || sh.stop.load(Ordering::Relaxed) {
                 break;
+            }
+            if sh.help_next.load(Ordering::Relaxed) != NO_HELP {
+                sh.help();
+                t0 = Instant::now();
             }
             std::hint::spin_loop();
             spins = spins.wrapping_add(1);
@@ -273,5 +393,45 @@ mod tests {
         assert!(w.apply(&bad, &mut got).is_err());
         w.apply(&[0.0; 200], &mut got).unwrap();
         assert!(got.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn helper_runs_every_block_once_on_both_threads() {
+        let mut w = MvmWorker::new(small(), Duration::from_millis(50)).unwrap();
+        let h = w.helper();
+        let caller = std::thread::current().id();
+        let s = vec![0.1f32; 200];
+        let mut out = vec![0f32; 10];
+        let mut on_worker = 0;
+        for _ in 0..50 {
+            // A call wakes the worker, which then spins (and helps) for up to 50 ms.
+            w.apply(&s, &mut out).unwrap();
+            let counts: Vec<AtomicUsize> = (0..24).map(|_| AtomicUsize::new(0)).collect();
+            let others = AtomicUsize::new(0);
+            h.run(counts.len(), &|b| {
+                counts[b].fetch_add(1, Ordering::SeqCst);
+                if std::thread::current().id() != caller {
+                    others.fetch_add(1, Ordering::SeqCst);
+                }
+                let t = Instant::now();
+                while t.elapsed() < Duration::from_micros(20) {
+                    std::hint::spin_loop();
+                }
+            });
+            for (b, c) in counts.iter().enumerate() {
+                assert_eq!(c.load(Ordering::SeqCst), 1, "block {b}");
+            }
+            on_worker += others.load(Ordering::SeqCst);
+        }
+        assert!(on_worker > 0, "the spinning worker never took a block");
+        h.run(0, &|_| panic!("no blocks"));
+        // Without the worker the caller runs every block itself.
+        drop(w);
+        let counts: Vec<AtomicUsize> = (0..10).map(|_| AtomicUsize::new(0)).collect();
+        h.run(counts.len(), &|b| {
+            assert_eq!(std::thread::current().id(), caller);
+            counts[b].fetch_add(1, Ordering::SeqCst);
+        });
+        assert!(counts.iter().all(|c| c.load(Ordering::SeqCst) == 1));
     }
 }
