@@ -555,7 +555,7 @@ impl CnnInt8Forward {
         if out.len() != self.num_modes {
             return Err(Error::shape("cnn output", self.num_modes, out.len()));
         }
-        if input.iter().any(|v| !v.is_finite()) {
+        if !crate::kernels::all_finite(input) {
             return Err(Error::NonFinite("cnn input"));
         }
         self.load_input(input);
@@ -593,15 +593,18 @@ impl CnnInt8Forward {
         let np = n + 2;
         let s = self.in_scale;
         let (cx, cy) = input.split_at(n * n);
-        let q = |v: f32| (rne_small((v / s).clamp(-127.0, 127.0)) as i32 + 128) as u8;
+        let q = |v: f32| quantise_input(v, s);
         for y in 0..n {
             let dst = &mut self.x0
                 [((y + 1) * np + 1) * IN_CHANNELS..((y + 1) * np + 1 + n) * IN_CHANNELS];
-            for ((d, &vx), &vy) in dst
-                .chunks_exact_mut(IN_CHANNELS)
-                .zip(&cx[y * n..(y + 1) * n])
-                .zip(&cy[y * n..(y + 1) * n])
-            {
+            let (rx, ry) = (&cx[y * n..(y + 1) * n], &cy[y * n..(y + 1) * n]);
+            #[cfg(target_arch = "x86_64")]
+            if matches!(self.isa, Int8Isa::Avx512Vnni | Int8Isa::Amx) {
+                // SAFETY: these ISAs are only kept where the CPU has AVX-512F/BW.
+                unsafe { super::int8_x86::quantise_row_avx512(rx, ry, s, dst) };
+                continue;
+            }
+            for ((d, &vx), &vy) in dst.chunks_exact_mut(IN_CHANNELS).zip(rx).zip(ry) {
                 d[0] = q(vx);
                 d[1] = q(vy);
             }
@@ -710,7 +713,7 @@ impl CnnInt8Forward {
         conv::<G32>(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h);
         conv::<G32>(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h);
         conv::<G32>(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h);
-        head(
+        super::int8_x86::head_vnni(
             &self.head_w,
             &self.head_bias,
             &self.head_mult,
@@ -745,7 +748,7 @@ impl CnnInt8Forward {
             conv(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h, sc);
             conv(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h, sc);
         }
-        head(
+        super::int8_x86::head_vnni(
             &self.head_w,
             &self.head_bias,
             &self.head_mult,
@@ -809,20 +812,42 @@ fn head(
     h: usize,
     feat: &mut [u8],
 ) {
-    let hh = h * h;
     for y in 0..h {
         for x in 0..h {
-            let o = ((y + 1) * (h + 2) + x + 1) * CHANNELS;
-            let px = &c[o..o + CHANNELS];
-            for co in 0..HEAD_CHANNELS {
-                let mut acc = bias[co];
-                for j in 0..CHANNELS {
-                    acc = acc.wrapping_add(i32::from(px[j]) * i32::from(w[co][j]));
-                }
-                feat[co * hh + y * h + x] = requant(acc, mult[co]);
-            }
+            head_pixel(w, bias, mult, c, h, y, x, feat);
         }
     }
+}
+
+/// The head's 4 outputs of pixel `(y, x)` (see [`head`]).
+#[inline]
+#[allow(clippy::too_many_arguments)]
+pub(super) fn head_pixel(
+    w: &[[i8; CHANNELS]; HEAD_CHANNELS],
+    bias: &[i32; HEAD_CHANNELS],
+    mult: &[f32; HEAD_CHANNELS],
+    c: &[u8],
+    h: usize,
+    y: usize,
+    x: usize,
+    feat: &mut [u8],
+) {
+    let o = ((y + 1) * (h + 2) + x + 1) * CHANNELS;
+    let px = &c[o..o + CHANNELS];
+    for co in 0..HEAD_CHANNELS {
+        let mut acc = bias[co];
+        for j in 0..CHANNELS {
+            acc = acc.wrapping_add(i32::from(px[j]) * i32::from(w[co][j]));
+        }
+        feat[co * h * h + y * h + x] = requant(acc, mult[co]);
+    }
+}
+
+/// The input byte of the normalised difference `v` at input scale `s`:
+/// `round_half_even(clamp(v / s, -127, 127)) + 128`.
+#[inline(always)]
+pub(super) fn quantise_input(v: f32, s: f32) -> u8 {
+    (rne_small((v / s).clamp(-127.0, 127.0)) as i32 + 128) as u8
 }
 
 /// Portable 3x3 convolution (padding 1) + requantisation. `inp` is padded channels-last

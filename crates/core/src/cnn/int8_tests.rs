@@ -492,3 +492,38 @@ fn fc_in_blocks_on_other_threads_gives_the_same_bits() {
         }
     }
 }
+
+/// The AVX-512 input quantisation gives the portable bytes, ties and clamping included.
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn vector_input_quantisation_matches_portable() {
+    if !Int8Isa::Avx512Vnni.available() {
+        return;
+    }
+    let s = 0.0123f32;
+    // Every half step from -140 to 140 (ties), a sweep between them, extremes, signed zeros;
+    // 37 values per row so that the scalar remainder runs too.
+    let mut v: Vec<f32> = (-280..=280).map(|k| k as f32 * 0.5 * s).collect();
+    v.extend((0..500).map(|k| (k as f32 * 0.7331).sin() * 130.0 * s));
+    v.extend([
+        0.0,
+        -0.0,
+        1e30,
+        -1e30,
+        f32::MAX,
+        -f32::MAX,
+        1e-30,
+        s * 127.5,
+        -s * 127.5,
+    ]);
+    for row in v.chunks(37) {
+        let ry: Vec<f32> = row.iter().rev().map(|x| -x).collect();
+        let mut got = vec![0u8; 2 * row.len()];
+        // SAFETY: AVX-512 VNNI (hence F/BW) is available (checked above).
+        unsafe { super::int8_x86::quantise_row_avx512(row, &ry, s, &mut got) };
+        for (k, (&a, &b)) in row.iter().zip(&ry).enumerate() {
+            assert_eq!(got[2 * k], super::int8::quantise_input(a, s), "{a}");
+            assert_eq!(got[2 * k + 1], super::int8::quantise_input(b, s), "{b}");
+        }
+    }
+}

@@ -12,7 +12,7 @@
 use std::arch::x86_64::*;
 
 use super::int8::QConv;
-use super::CHANNELS;
+use super::{CHANNELS, HEAD_CHANNELS};
 
 /// Checks the buffer bounds every conv kernel relies on (once per layer).
 fn check_conv_bounds<const G: usize>(
@@ -302,5 +302,122 @@ fn fc_rows_avx2<const R: usize>(w: &[i8], x: &[u8], acc: &mut [i32], r: usize) {
         let v = _mm_add_epi32(v, _mm_shuffle_epi32::<0b01_00_11_10>(v));
         let v = _mm_add_epi32(v, _mm_shuffle_epi32::<0b10_11_00_01>(v));
         acc[r + q] = _mm_cvtsi128_si32(v);
+    }
+}
+
+/// AVX-512 VNNI head (conv6: 1x1, 32 -> 4 channels, + ReLU) from the padded
+/// `[h + 2][h + 2][32]` bytes `c` into `feat` (C, H, W): groups of 4 pixels of a row, the 16
+/// int32 lanes holding (channel, pixel); the remaining pixels of a row by `int8::head_pixel`.
+/// The exact int32 sums and the f32 requantisation of the portable `head` (same bytes).
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+pub(super) fn head_vnni(
+    w: &[[i8; CHANNELS]; HEAD_CHANNELS],
+    bias: &[i32; HEAD_CHANNELS],
+    mult: &[f32; HEAD_CHANNELS],
+    c: &[u8],
+    h: usize,
+    feat: &mut [u8],
+) {
+    let hh = h * h;
+    assert!(c.len() >= (h + 2) * (h + 2) * CHANNELS && feat.len() >= HEAD_CHANNELS * hh);
+    // Lane i = 4 co + p: weights of channel co, dword group g; bias and multiplier of co.
+    let wv: [__m512i; 8] = std::array::from_fn(|g| {
+        let d: [i32; 16] = std::array::from_fn(|i| {
+            let r = &w[i / 4][4 * g..4 * g + 4];
+            i32::from_le_bytes([r[0] as u8, r[1] as u8, r[2] as u8, r[3] as u8])
+        });
+        // SAFETY: 16 i32 = 64 bytes.
+        unsafe { _mm512_loadu_si512(d.as_ptr() as *const _) }
+    });
+    // Lane i reads dword 8 p + g of the 4 pixels (32 dwords: 0..16 `lo`, 16..32 `hi`).
+    let idx: [__m512i; 8] = std::array::from_fn(|g| {
+        let d: [i32; 16] = std::array::from_fn(|i| (8 * (i % 4) + g) as i32);
+        // SAFETY: as above.
+        unsafe { _mm512_loadu_si512(d.as_ptr() as *const _) }
+    });
+    let bv = {
+        let d: [i32; 16] = std::array::from_fn(|i| bias[i / 4]);
+        // SAFETY: as above.
+        unsafe { _mm512_loadu_si512(d.as_ptr() as *const _) }
+    };
+    let mv = {
+        let d: [f32; 16] = std::array::from_fn(|i| mult[i / 4]);
+        // SAFETY: 16 f32.
+        unsafe { _mm512_loadu_ps(d.as_ptr()) }
+    };
+    let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
+    for y in 0..h {
+        let mut x = 0;
+        while x + 4 <= h {
+            let o = ((y + 1) * (h + 2) + x + 1) * CHANNELS;
+            // SAFETY: pixels x .. x + 4 of row y: 128 bytes from `o` lie within `c` (x + 4 <=
+            // h < h + 2, asserted length); the 4 stores of 4 bytes lie within plane co's row
+            // y (x + 4 <= h).
+            unsafe {
+                let lo = _mm512_loadu_si512(c.as_ptr().add(o) as *const _);
+                let hi = _mm512_loadu_si512(c.as_ptr().add(o + 64) as *const _);
+                let mut acc = bv;
+                for g in 0..8 {
+                    let a = _mm512_permutex2var_epi32(lo, idx[g], hi);
+                    acc = _mm512_dpbusd_epi32(acc, a, wv[g]);
+                }
+                let f = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), mv);
+                let f = _mm512_min_ps(_mm512_max_ps(f, zero), top);
+                let i = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+                    f,
+                );
+                let b = _mm512_cvtepi32_epi8(i);
+                let bytes: [u32; 4] = std::mem::transmute(b);
+                for (co, &v) in bytes.iter().enumerate() {
+                    (feat.as_mut_ptr().add(co * hh + y * h + x) as *mut u32).write_unaligned(v);
+                }
+            }
+            x += 4;
+        }
+        while x < h {
+            super::int8::head_pixel(w, bias, mult, c, h, y, x, feat);
+            x += 1;
+        }
+    }
+}
+
+/// AVX-512 input quantisation of `load_input`, `round_half_even(clamp(v / s, -127, 127))`
+/// plus 128, of the x and y differences of one row (`n` each), interleaved into `dst` (`2 n`
+/// bytes); the same f32 operations as the portable code (same bytes).
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(super) fn quantise_row_avx512(cx: &[f32], cy: &[f32], s: f32, dst: &mut [u8]) {
+    let n = cx.len();
+    assert!(cy.len() == n && dst.len() == 2 * n);
+    let (sv, lo, hi) = (
+        _mm512_set1_ps(s),
+        _mm512_set1_ps(-127.0),
+        _mm512_set1_ps(127.0),
+    );
+    let off = _mm512_set1_epi32(128);
+    let q = |v: __m512| {
+        let f = _mm512_min_ps(_mm512_max_ps(_mm512_div_ps(v, sv), lo), hi);
+        let i = _mm512_cvt_roundps_epi32::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(f);
+        _mm512_cvtepi32_epi8(_mm512_add_epi32(i, off))
+    };
+    let mut k = 0;
+    while k + 16 <= n {
+        // SAFETY: elements k .. k + 16 of cx and cy, bytes 2 k .. 2 k + 32 of dst.
+        unsafe {
+            let bx = q(_mm512_loadu_ps(cx.as_ptr().add(k)));
+            let by = q(_mm512_loadu_ps(cy.as_ptr().add(k)));
+            _mm_storeu_si128(
+                dst.as_mut_ptr().add(2 * k) as *mut __m128i,
+                _mm_unpacklo_epi8(bx, by),
+            );
+            _mm_storeu_si128(
+                dst.as_mut_ptr().add(2 * k + 16) as *mut __m128i,
+                _mm_unpackhi_epi8(bx, by),
+            );
+        }
+        k += 16;
+    }
+    for k in k..n {
+        dst[2 * k] = super::int8::quantise_input(cx[k], s);
+        dst[2 * k + 1] = super::int8::quantise_input(cy[k], s);
     }
 }
