@@ -91,8 +91,10 @@ pub struct MvmWeights {
     pub precision: MvmPrecision,
     /// The factored form of the same `R` ([`FactoredMvm`], from `Mvm::factored`), used instead
     /// of the dense `R` when given (each reconstructor builds its own clone of it; it streams
-    /// about two thirds of the bytes of the int16 `R` per frame). With 2 threads it runs on a
-    /// persistent worker thread ([`MvmWorker`]) while the calling thread runs the CNN.
+    /// less than half the bytes of the int16 `R` per frame). With 2 threads it runs on a
+    /// persistent worker thread ([`MvmWorker`]) while the calling thread runs the CNN; the
+    /// worker then takes blocks of the int8 CNN's fully connected layer
+    /// ([`crate::mvm::MvmHelper`], bit-identical to one thread).
     pub factored: Option<Arc<FactoredMvm>>,
 }
 
