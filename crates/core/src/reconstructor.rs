@@ -767,9 +767,10 @@ mod tests {
     }
 
     /// int8 CNN+MVM with the factored MVM: on 2 threads the worker computes the MVM and takes
-    /// blocks of the fc; the result has the bits of the 1-thread one, call after call.
+    /// blocks of conv3..conv5 and the fc; the result has the bits of the 1-thread one, call
+    /// after call.
     #[test]
-    fn int8_cnn_mvm_shares_the_fc_with_the_worker_bit_identically() {
+    fn int8_cnn_mvm_shares_layers_with_the_worker_bit_identically() {
         use crate::cnn::random_model_bytes_calibrated;
         use crate::mvm::{simulator_interaction_matrix, FactoredOptions, Mvm};
         let sim = Simulator::new(&small_config()).unwrap();

@@ -562,13 +562,13 @@ impl CnnInt8Forward {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `with_options` only keeps an ISA the CPU supports.
-            Int8Isa::Avx512Vnni => unsafe { self.layers_vnni() },
+            Int8Isa::Avx512Vnni => unsafe { self.layers_vnni(runner) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
             Int8Isa::Avx2 => unsafe { self.layers_avx2() },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above (AMX usable, with AVX-512 VNNI).
-            Int8Isa::Amx => unsafe { self.layers_amx() },
+            Int8Isa::Amx => unsafe { self.layers_amx(runner) },
             _ => self.layers_portable(),
         }
         self.fc(runner);
@@ -644,6 +644,56 @@ impl CnnInt8Forward {
         }
     }
 
+    /// conv3 (`layer` 2), conv4 (3) or conv5 (4) in blocks of [`CONV_BLOCK_ROWS`] output rows
+    /// through `runner` (VNNI or AMX ISAs only). A block runs on AMX tiles if the ISA has them
+    /// and the one AMX scratch is free (whichever thread takes it first), else with VNNI: the
+    /// same bytes either way.
+    #[cfg(target_arch = "x86_64")]
+    fn conv_shared(&mut self, layer: usize, runner: &dyn BlockRunner) {
+        use super::int8_amx::conv_amx_rows;
+        use super::int8_x86::conv_vnni_rows;
+        use std::sync::atomic::{AtomicBool, Ordering};
+        debug_assert!(matches!(self.isa, Int8Isa::Avx512Vnni | Int8Isa::Amx));
+        let n = self.n;
+        let h = feature_size(n);
+        let (np, hp, s32) = (n + 2, h + 2, CHANNELS);
+        let (inp, out, row_bytes, step, stride): (&[u8], &mut [u8], usize, usize, usize) =
+            match layer {
+                2 => (&self.b, &mut self.c, np * s32, 2 * s32, 2),
+                3 => (&self.c, &mut self.d, hp * s32, s32, 1),
+                _ => (&self.d, &mut self.c, hp * s32, s32, 1),
+            };
+        let q = &self.conv[layer];
+        let out = (SyncPtr(out.as_mut_ptr()), out.len());
+        let use_amx = self.isa == Int8Isa::Amx;
+        let scratch = (
+            SyncPtr(self.amx_scratch.as_mut_ptr()),
+            self.amx_scratch.len(),
+        );
+        let amx_free = AtomicBool::new(true);
+        runner.run(h.div_ceil(CONV_BLOCK_ROWS), &|b| {
+            let rows = b * CONV_BLOCK_ROWS..((b + 1) * CONV_BLOCK_ROWS).min(h);
+            let o = (out.0.get(), out.1);
+            if use_amx
+                && amx_free
+                    .compare_exchange(true, false, Ordering::Acquire, Ordering::Relaxed)
+                    .is_ok()
+            {
+                // SAFETY: AMX is available (`use_amx`); this block alone holds the scratch
+                // (the flag) and alone writes output rows `rows` (blocks are disjoint, the
+                // runner returns after all of them); the buffers carry their zero slack.
+                unsafe {
+                    let sc = std::slice::from_raw_parts_mut(scratch.0.get(), scratch.1);
+                    conv_amx_rows(inp, row_bytes, step, stride, q, o, h, rows, sc);
+                }
+                amx_free.store(true, Ordering::Release);
+            } else {
+                // SAFETY: the ISA has AVX-512 VNNI; the rows as above.
+                unsafe { conv_vnni_rows::<G32>(inp, row_bytes, step, stride, q, o, h, rows) };
+            }
+        });
+    }
+
     fn layers_portable(&mut self) {
         let n = self.n;
         let h = feature_size(n);
@@ -699,7 +749,7 @@ impl CnnInt8Forward {
     /// The CPU must support AVX-512F, AVX-512BW and AVX-512 VNNI.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn layers_vnni(&mut self) {
+    unsafe fn layers_vnni(&mut self, runner: Option<&dyn BlockRunner>) {
         use super::int8_x86::conv_vnni as conv;
         let n = self.n;
         let h = feature_size(n);
@@ -710,9 +760,15 @@ impl CnnInt8Forward {
         let s32 = CHANNELS;
         conv::<G1>(&self.x0, np * s2, s2, 1, &cc[0], &mut self.a, n);
         conv::<G32>(&self.a, np * s32, s32, 1, &cc[1], &mut self.b, n);
-        conv::<G32>(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h);
-        conv::<G32>(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h);
-        conv::<G32>(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h);
+        if let Some(r) = runner {
+            for layer in 2..5 {
+                self.conv_shared(layer, r);
+            }
+        } else {
+            conv::<G32>(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h);
+            conv::<G32>(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h);
+            conv::<G32>(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h);
+        }
         super::int8_x86::head_vnni(
             &self.head_w,
             &self.head_bias,
@@ -729,7 +785,7 @@ impl CnnInt8Forward {
     /// [`Int8Isa::Amx`] must be available.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn layers_amx(&mut self) {
+    unsafe fn layers_amx(&mut self, runner: Option<&dyn BlockRunner>) {
         use super::int8_amx::conv_amx as conv;
         use super::int8_x86::conv_vnni;
         let n = self.n;
@@ -744,9 +800,16 @@ impl CnnInt8Forward {
         // SAFETY: AMX is available (caller); the buffers carry `ACT_SLACK` zero bytes.
         unsafe {
             conv(&self.a, np * s32, s32, 1, &cc[1], &mut self.b, n, sc);
-            conv(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h, sc);
-            conv(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h, sc);
-            conv(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h, sc);
+            if runner.is_none() {
+                conv(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h, sc);
+                conv(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h, sc);
+                conv(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h, sc);
+            }
+        }
+        if let Some(r) = runner {
+            for layer in 2..5 {
+                self.conv_shared(layer, r);
+            }
         }
         super::int8_x86::head_vnni(
             &self.head_w,
@@ -771,19 +834,28 @@ pub trait BlockRunner {
 
 /// A pointer that may be shared between the threads of a [`BlockRunner`] (each block writes
 /// its own part of the buffer).
-#[derive(Clone, Copy)]
-struct SyncPtr(*mut i32);
-// SAFETY: used only for disjoint writes by the blocks of one `run`, which returns after them.
-unsafe impl Sync for SyncPtr {}
+struct SyncPtr<T>(*mut T);
+impl<T> Clone for SyncPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for SyncPtr<T> {}
+// SAFETY: used only for disjoint writes by the blocks of one `run`, which returns after them
+// (and, for the AMX scratch, by one block at a time: see `conv_shared`).
+unsafe impl<T> Sync for SyncPtr<T> {}
 // SAFETY: as above.
-unsafe impl Send for SyncPtr {}
+unsafe impl<T> Send for SyncPtr<T> {}
 
-impl SyncPtr {
+impl<T> SyncPtr<T> {
     /// The pointer (a method, so that closures capture the `Sync` wrapper, not its field).
-    fn get(self) -> *mut i32 {
+    fn get(self) -> *mut T {
         self.0
     }
 }
+
+/// Output rows per block of the convolutions shared through a [`BlockRunner`].
+const CONV_BLOCK_ROWS: usize = 4;
 
 /// The portable fc: `acc[r] = sum_j w[r][j] x[j]` (int32, exact).
 fn fc_portable(w: &[i8], x: &[u8], acc: &mut [i32]) {

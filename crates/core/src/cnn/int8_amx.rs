@@ -242,6 +242,7 @@ macro_rules! ky_asm {
 /// # Safety
 /// [`available`] must be true and the CPU must support AVX-512F/BW.
 #[target_feature(enable = "avx512f,avx512bw")]
+#[allow(clippy::too_many_arguments)]
 pub(super) unsafe fn conv_amx(
     inp: &[u8],
     row_bytes: usize,
@@ -252,16 +253,52 @@ pub(super) unsafe fn conv_amx(
     ho: usize,
     scratch: &mut [Line64],
 ) {
-    assert!(ho >= 1);
+    // SAFETY: the caller's contract; `out` is borrowed mutably for the call.
+    unsafe {
+        conv_amx_rows(
+            inp,
+            row_bytes,
+            step,
+            stride,
+            q,
+            (out.as_mut_ptr(), out.len()),
+            ho,
+            0..ho,
+            scratch,
+        )
+    }
+}
+
+/// [`conv_amx`] for the output rows `rows` only, into the output buffer `out` (pointer and
+/// length), of which it writes only those rows' pixels: blocks of one call may run on several
+/// threads at once on disjoint row ranges.
+///
+/// # Safety
+/// As [`conv_amx`]; `out` points to `out.1` writable bytes that no one else reads or writes
+/// in the rows `rows` during the call; `rows` lies within `0..ho`.
+#[target_feature(enable = "avx512f,avx512bw")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn conv_amx_rows(
+    inp: &[u8],
+    row_bytes: usize,
+    step: usize,
+    stride: usize,
+    q: &QConv,
+    out: (*mut u8, usize),
+    ho: usize,
+    rows: std::ops::Range<usize>,
+    scratch: &mut [Line64],
+) {
+    assert!(ho >= 1 && rows.start < rows.end && rows.end <= ho);
     let last_in = (stride * (ho - 1) + 2) * row_bytes + (ho - 1) * step + READ;
     assert!(last_in <= inp.len(), "int8 amx conv input buffer too small");
     assert!(q.wt.len() == W_LINES, "int8 amx weights missing");
     assert!(scratch.len() >= SCRATCH_LINES, "int8 amx scratch too small");
     let last_out = (ho * (ho + 2) + ho + 1) * CHANNELS;
-    assert!(last_out <= out.len(), "int8 conv output buffer too small");
+    assert!(last_out <= out.1, "int8 conv output buffer too small");
     let m = ho.min(16);
     let per_row = ho.div_ceil(16);
-    let blocks = ho * per_row;
+    let blocks = (rows.end - rows.start) * per_row;
     // Block j of output row y starts at pixel min(16 j, ho - m); `next` steps (y, j).
     let next = |(y, j): (usize, usize)| {
         if j + 1 == per_row {
@@ -271,13 +308,13 @@ pub(super) unsafe fn conv_amx(
         }
     };
     let pos = |(y, j): (usize, usize)| (y, (16 * j).min(ho - m));
-    let mut nb = (0, 0);
+    let mut nb = (rows.start, 0);
     let cfg = tile_config(m);
     let ip = inp.as_ptr();
     let wp0 = q.wt.as_ptr() as *const u8;
     let bp = q.wt[W_LINES - 2..].as_ptr() as *const u8;
     let sp0 = scratch.as_mut_ptr() as *mut i32;
-    let rq = Requant::new(q, out.as_mut_ptr(), ho + 2, m);
+    let rq = Requant::new(q, out.0, ho + 2, m);
     // Requantisation units (pixel pairs) of a pair of blocks, and the three parts.
     let units = 2 * m.div_ceil(2);
     let (u1, u2) = (units / 3, 2 * units / 3);

@@ -475,20 +475,28 @@ impl BlockRunner for ScopedReverse {
     }
 }
 
+/// The layers a runner shares (the fc; with VNNI or AMX also conv3..conv5, AMX tiles or VNNI
+/// per block) give the bits of one thread, however the blocks are spread.
 #[test]
-fn fc_in_blocks_on_other_threads_gives_the_same_bits() {
-    // 216 modes, two-term fc: 432 rows, 7 blocks of FC_BLOCK_ROWS (the last one partial).
-    let (n, m) = (32, 216);
-    let model = calibrated(n, m, 9);
-    let x = random_int8_test_input(n, 3);
-    for isa in available_isas() {
-        for opts in all_options() {
-            let mut f = CnnInt8Forward::with_options(&model, isa, opts).unwrap();
-            let (mut a, mut b) = (vec![0f32; m], vec![0f32; m]);
-            f.forward(&x, &mut a).unwrap();
-            f.forward_with(&x, &mut b, Some(&ScopedReverse)).unwrap();
-            assert_eq!(a, b, "{isa:?} {opts:?}");
-            assert!(a.iter().any(|&v| v != 0.0));
+fn shared_layers_on_other_threads_give_the_same_bits() {
+    // 216 modes, two-term fc: 432 rows, 7 blocks of FC_BLOCK_ROWS (the last one partial);
+    // n = 33: 17 feature rows, 5 conv blocks (the last one partial).
+    for (n, m) in [(32, 216), (33, 7)] {
+        let model = calibrated(n, m, 9);
+        let x = random_int8_test_input(n, 3);
+        for isa in available_isas() {
+            for opts in all_options() {
+                let mut f = CnnInt8Forward::with_options(&model, isa, opts).unwrap();
+                let mut g = f.clone();
+                let (mut a, mut b) = (vec![0f32; m], vec![0f32; m]);
+                f.forward(&x, &mut a).unwrap();
+                g.forward_with(&x, &mut b, Some(&ScopedReverse)).unwrap();
+                assert_eq!(a, b, "{isa:?} {opts:?}");
+                assert_eq!(f.c, g.c);
+                assert_eq!(f.d, g.d);
+                assert_eq!(f.feat, g.feat);
+                assert!(a.iter().any(|&v| v != 0.0));
+            }
         }
     }
 }

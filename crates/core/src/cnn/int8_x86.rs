@@ -21,7 +21,7 @@ fn check_conv_bounds<const G: usize>(
     step: usize,
     stride: usize,
     q: &QConv,
-    out: &[u8],
+    out_len: usize,
     ho: usize,
 ) {
     assert!(ho >= 1);
@@ -32,7 +32,7 @@ fn check_conv_bounds<const G: usize>(
         "int8 conv weights too small"
     );
     let last_out = (ho * (ho + 2) + ho + 1) * CHANNELS;
-    assert!(last_out <= out.len(), "int8 conv output buffer too small");
+    assert!(last_out <= out_len, "int8 conv output buffer too small");
 }
 
 /// AVX-512 VNNI 3x3 convolution + requantisation (see `conv_portable` for the arguments).
@@ -46,10 +46,44 @@ pub(super) fn conv_vnni<const G: usize>(
     out: &mut [u8],
     ho: usize,
 ) {
-    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out, ho);
+    // SAFETY: `out` is borrowed mutably for the call; all rows.
+    unsafe {
+        conv_vnni_rows::<G>(
+            inp,
+            row_bytes,
+            step,
+            stride,
+            q,
+            (out.as_mut_ptr(), out.len()),
+            ho,
+            0..ho,
+        )
+    }
+}
+
+/// [`conv_vnni`] for the output rows `rows` only, into the output buffer `out` (pointer and
+/// length), of which it writes only those rows' pixels.
+///
+/// # Safety
+/// `out` points to `out.1` writable bytes that no one else reads or writes in the rows `rows`
+/// during the call; `rows` lies within `0..ho`.
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn conv_vnni_rows<const G: usize>(
+    inp: &[u8],
+    row_bytes: usize,
+    step: usize,
+    stride: usize,
+    q: &QConv,
+    out: (*mut u8, usize),
+    ho: usize,
+    rows: std::ops::Range<usize>,
+) {
+    assert!(rows.start <= rows.end && rows.end <= ho);
+    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out.1, ho);
     let ip = inp.as_ptr();
     let wp = q.w.as_ptr();
-    let op = out.as_mut_ptr();
+    let op = out.0;
     // SAFETY: every access below stays within the bounds checked by `check_conv_bounds`
     // (unaligned loads/stores only).
     unsafe {
@@ -67,7 +101,7 @@ pub(super) fn conv_vnni<const G: usize>(
             stride,
             out_wp: ho + 2,
         };
-        for y in 0..ho {
+        for y in rows {
             let mut x = 0;
             while x + 8 <= ho {
                 block_vnni::<8, G>(ip, wp, op, &k, b, m, y, x);
@@ -155,7 +189,7 @@ pub(super) fn conv_avx2<const G: usize>(
     out: &mut [u8],
     ho: usize,
 ) {
-    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out, ho);
+    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out.len(), ho);
     assert!(
         q.w16.len() >= 3 * G * CHANNELS * 4,
         "int8 conv i16 weights missing"
