@@ -63,8 +63,8 @@ class Reconstructor:
         CNN's arithmetic; the MVM keeps the precision it was loaded with, ``"int16-factored"``
         included). ``threads``: 1 or 2 (2 = one persistent worker thread computes the MVM, or
         part of it, while the calling thread runs the CNN; with an ``"int16-factored"`` MVM and
-        the int8 CNN the worker then also computes blocks of the CNN's fully connected layer,
-        with the same result bits); closed-loop runs use one thread each."""
+        the int8 CNN the worker then also computes blocks of the CNN's conv3..conv5 and fully
+        connected layer, with the same result bits); closed-loop runs use one thread each."""
         p = os.fspath(model_path)
         if not os.path.exists(p):
             raise FileNotFoundError(f"no model file at {p}")

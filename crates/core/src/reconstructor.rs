@@ -93,7 +93,7 @@ pub struct MvmWeights {
     /// of the dense `R` when given (each reconstructor builds its own clone of it; it streams
     /// less than half the bytes of the int16 `R` per frame). With 2 threads it runs on a
     /// persistent worker thread ([`MvmWorker`]) while the calling thread runs the CNN; the
-    /// worker then takes blocks of the int8 CNN's fully connected layer
+    /// worker then takes blocks of the int8 CNN's conv3..conv5 and fully connected layer
     /// ([`crate::mvm::MvmHelper`], bit-identical to one thread).
     pub factored: Option<Arc<FactoredMvm>>,
 }

@@ -539,9 +539,11 @@ impl CnnInt8Forward {
         self.forward_with(input, out, None)
     }
 
-    /// [`Self::forward`] with the fully connected layer run in blocks of [`FC_BLOCK_ROWS`] rows
-    /// through `runner` (which may share them with another thread). The same bits either way:
-    /// each row is one exact int32 dot product. No heap allocation.
+    /// [`Self::forward`] with layers run in blocks through `runner` (which may share them with
+    /// another thread): the fully connected layer in blocks of [`FC_BLOCK_ROWS`] rows and, on
+    /// the VNNI and AMX paths, conv3..conv5 in blocks of 4 output rows. The same bits either
+    /// way: every output is the same exact int32 sum and requantisation whichever thread and
+    /// kernel computes it. No heap allocation.
     pub fn forward_with(
         &mut self,
         input: &[f32],

@@ -10,9 +10,10 @@
 //! spawn per call.
 //!
 //! While it spins between calls the worker also takes blocks of other work that the caller
-//! shares through an [`MvmHelper`] (the CNN's fully connected layer in CNN+MVM): the caller
-//! publishes the blocks, both threads claim them one at a time (one compare-exchange each), and
-//! [`MvmHelper`]'s `run` returns once every block is done and the worker has let go of the job.
+//! shares through an [`MvmHelper`] (in CNN+MVM: blocks of the int8 CNN's conv3..conv5 and fc).
+//! The caller publishes the blocks, both threads claim them one at a time (one
+//! compare-exchange each), and [`MvmHelper`]'s `run` returns once every block is done and the
+//! worker has let go of the job.
 
 use super::factored::FactoredMvm;
 use crate::cnn::BlockRunner;
