@@ -707,24 +707,30 @@ mod tests {
         assert!(rec.reconstruct_images(&images, &mut out).is_err());
     }
 
+    /// The small simulator's MVM (alpha 0.1) and its weights with the factored form.
+    fn factored_weights(sim: &Simulator) -> (crate::mvm::Mvm, Arc<FactoredMvm>, MvmWeights) {
+        use crate::mvm::{simulator_interaction_matrix, FactoredOptions, Mvm};
+        let mvm = Mvm::with_alpha(simulator_interaction_matrix(sim, 0.3).unwrap(), 0.1).unwrap();
+        let fact = Arc::new(mvm.factored(None, FactoredOptions::default()).unwrap());
+        let w = MvmWeights {
+            r: Arc::new(mvm.r_row_major()),
+            n_act: sim.num_actuators(),
+            n_meas: sim.num_measurements(),
+            precision: MvmPrecision::F32,
+            factored: Some(fact.clone()),
+        };
+        (mvm, fact, w)
+    }
+
     #[test]
     fn factored_mvm_is_used_on_one_and_two_threads() {
-        use crate::mvm::{simulator_interaction_matrix, FactoredOptions, Mvm};
         let sim = Simulator::new(&small_config()).unwrap();
         let (n, na, nm) = (
             sim.output_pixels(),
             sim.num_actuators(),
             sim.num_measurements(),
         );
-        let mvm = Mvm::with_alpha(simulator_interaction_matrix(&sim, 0.3).unwrap(), 0.1).unwrap();
-        let fact = Arc::new(mvm.factored(None, FactoredOptions::default()).unwrap());
-        let w = MvmWeights {
-            r: Arc::new(mvm.r_row_major()),
-            n_act: na,
-            n_meas: nm,
-            precision: MvmPrecision::F32,
-            factored: Some(fact.clone()),
-        };
+        let (mvm, fact, w) = factored_weights(&sim);
         let c: Vec<f32> = (0..na).map(|i| 0.05 * ((i * 7) % 5) as f32 - 0.1).collect();
         let mut ws = sim.workspace();
         let mut map = vec![0f32; sim.map_len()];
@@ -772,23 +778,9 @@ mod tests {
     #[test]
     fn int8_cnn_mvm_shares_layers_with_the_worker_bit_identically() {
         use crate::cnn::random_model_bytes_calibrated;
-        use crate::mvm::{simulator_interaction_matrix, FactoredOptions, Mvm};
         let sim = Simulator::new(&small_config()).unwrap();
-        let (n, na, nm) = (
-            sim.output_pixels(),
-            sim.num_actuators(),
-            sim.num_measurements(),
-        );
-        let mvm = Mvm::with_alpha(simulator_interaction_matrix(&sim, 0.3).unwrap(), 0.1).unwrap();
-        let w = MvmWeights {
-            r: Arc::new(mvm.r_row_major()),
-            n_act: na,
-            n_meas: nm,
-            precision: MvmPrecision::F32,
-            factored: Some(Arc::new(
-                mvm.factored(None, FactoredOptions::default()).unwrap(),
-            )),
-        };
+        let (n, na) = (sim.output_pixels(), sim.num_actuators());
+        let (_, _, w) = factored_weights(&sim);
         let bytes = random_model_bytes_calibrated(n, na, 4, CnnMode::CnnMvm, "h", 8).unwrap();
         let cnn = Arc::new(CnnModel::from_bytes(&bytes, "test", None).unwrap());
         let build = |threads| {

@@ -501,26 +501,31 @@ struct Chunks<'a> {
 
 /// The reference kernel (the canonical order of the module docs).
 fn dots_portable(ch: &Chunks<'_>, sp: &[f32], y: &mut [f32]) {
+    /// Chunks `c0 .. c1` (weights `vals`, positions `idx`), chunk `k - c0` into accumulator
+    /// `(k - c0) mod 4`.
+    fn run<W: Copy>(
+        acc: &mut [[f32; CH]; NACC],
+        (c0, c1): (usize, usize),
+        idx: &[u16],
+        vals: &[W],
+        sp: &[f32],
+    ) where
+        f32: From<W>,
+    {
+        for k in c0..c1 {
+            let x = &sp[usize::from(idx[k]) * CH..][..CH];
+            let w = &vals[k * CH..][..CH];
+            let a = &mut acc[(k - c0) % NACC];
+            for l in 0..CH {
+                a[l] = f32::from(w[l]).mul_add(x[l], a[l]);
+            }
+        }
+    }
     for (j, o) in y.iter_mut().enumerate() {
         let mut acc = [[0f32; CH]; NACC];
-        let (c0, c1) = (ch.ofs[j] as usize, ch.ofs[j + 1] as usize);
-        for k in c0..c1 {
-            let x = &sp[usize::from(ch.idx[k]) * CH..][..CH];
-            let w = &ch.vals[k * CH..][..CH];
-            let a = &mut acc[(k - c0) % NACC];
-            for l in 0..CH {
-                a[l] = f32::from(w[l]).mul_add(x[l], a[l]);
-            }
-        }
-        let (c0, c1) = (ch.ofs8[j] as usize, ch.ofs8[j + 1] as usize);
-        for k in c0..c1 {
-            let x = &sp[usize::from(ch.idx8[k]) * CH..][..CH];
-            let w = &ch.vals8[k * CH..][..CH];
-            let a = &mut acc[(k - c0) % NACC];
-            for l in 0..CH {
-                a[l] = f32::from(w[l]).mul_add(x[l], a[l]);
-            }
-        }
+        let range = |ofs: &[u32]| (ofs[j] as usize, ofs[j + 1] as usize);
+        run(&mut acc, range(ch.ofs), ch.idx, ch.vals, sp);
+        run(&mut acc, range(ch.ofs8), ch.idx8, ch.vals8, sp);
         let mut t = [0f32; CH];
         for l in 0..CH {
             t[l] = (acc[0][l] + acc[1][l]) + (acc[2][l] + acc[3][l]);
