@@ -646,12 +646,12 @@ impl CnnInt8Forward {
         }
     }
 
-    /// conv3 (`layer` 2), conv4 (3) or conv5 (4) in blocks of [`CONV_BLOCK_ROWS`] output rows
-    /// through `runner` (VNNI or AMX ISAs only). A block runs on AMX tiles if the ISA has them
-    /// and the one AMX scratch is free (whichever thread takes it first), else with VNNI: the
-    /// same bytes either way.
+    /// conv3 (`layer` 2), conv4 (3) or conv5 (4) on the VNNI or AMX path: in blocks of
+    /// [`CONV_BLOCK_ROWS`] output rows through `runner`, or without one as a single block of
+    /// every row. A block runs on AMX tiles if the ISA has them and the one AMX scratch is free
+    /// (whichever thread takes it first), else with VNNI: the same bytes either way.
     #[cfg(target_arch = "x86_64")]
-    fn conv_shared(&mut self, layer: usize, runner: &dyn BlockRunner) {
+    fn conv_shared(&mut self, layer: usize, runner: Option<&dyn BlockRunner>) {
         use super::int8_amx::conv_amx_rows;
         use super::int8_x86::conv_vnni_rows;
         use std::sync::atomic::{AtomicBool, Ordering};
@@ -673,8 +673,7 @@ impl CnnInt8Forward {
             self.amx_scratch.len(),
         );
         let amx_free = AtomicBool::new(true);
-        runner.run(h.div_ceil(CONV_BLOCK_ROWS), &|b| {
-            let rows = b * CONV_BLOCK_ROWS..((b + 1) * CONV_BLOCK_ROWS).min(h);
+        let block = |rows: std::ops::Range<usize>| {
             let o = (out.0.get(), out.1);
             if use_amx
                 && amx_free
@@ -693,7 +692,13 @@ impl CnnInt8Forward {
                 // SAFETY: the ISA has AVX-512 VNNI; the rows as above.
                 unsafe { conv_vnni_rows::<G32>(inp, row_bytes, step, stride, q, o, h, rows) };
             }
-        });
+        };
+        match runner {
+            Some(r) => r.run(h.div_ceil(CONV_BLOCK_ROWS), &|b| {
+                block(b * CONV_BLOCK_ROWS..((b + 1) * CONV_BLOCK_ROWS).min(h))
+            }),
+            None => block(0..h),
+        }
     }
 
     fn layers_portable(&mut self) {
@@ -756,20 +761,13 @@ impl CnnInt8Forward {
         let n = self.n;
         let h = feature_size(n);
         let np = n + 2;
-        let hp = h + 2;
         let cc = &self.conv;
         let s2 = IN_CHANNELS;
         let s32 = CHANNELS;
         conv::<G1>(&self.x0, np * s2, s2, 1, &cc[0], &mut self.a, n);
         conv::<G32>(&self.a, np * s32, s32, 1, &cc[1], &mut self.b, n);
-        if let Some(r) = runner {
-            for layer in 2..5 {
-                self.conv_shared(layer, r);
-            }
-        } else {
-            conv::<G32>(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h);
-            conv::<G32>(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h);
-            conv::<G32>(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h);
+        for layer in 2..5 {
+            self.conv_shared(layer, runner);
         }
         super::int8_x86::head_vnni(
             &self.head_w,
@@ -793,25 +791,15 @@ impl CnnInt8Forward {
         let n = self.n;
         let h = feature_size(n);
         let np = n + 2;
-        let hp = h + 2;
         let cc = &self.conv;
         let s2 = IN_CHANNELS;
         let s32 = CHANNELS;
         let sc = &mut self.amx_scratch;
         conv_vnni::<G1>(&self.x0, np * s2, s2, 1, &cc[0], &mut self.a, n);
         // SAFETY: AMX is available (caller); the buffers carry `ACT_SLACK` zero bytes.
-        unsafe {
-            conv(&self.a, np * s32, s32, 1, &cc[1], &mut self.b, n, sc);
-            if runner.is_none() {
-                conv(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h, sc);
-                conv(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h, sc);
-                conv(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h, sc);
-            }
-        }
-        if let Some(r) = runner {
-            for layer in 2..5 {
-                self.conv_shared(layer, r);
-            }
+        unsafe { conv(&self.a, np * s32, s32, 1, &cc[1], &mut self.b, n, sc) };
+        for layer in 2..5 {
+            self.conv_shared(layer, runner);
         }
         super::int8_x86::head_vnni(
             &self.head_w,
