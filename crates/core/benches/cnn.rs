@@ -9,7 +9,7 @@ mod imp {
     use criterion::Criterion;
     use nlwfs_core::cnn::{
         random_int8_test_input, random_model_bytes_calibrated, CnnForward, CnnInt8Forward, CnnIsa,
-        CnnMode, CnnModel, Int8Isa, Int8Options,
+        CnnMode, CnnModel, FcWeights, Int8Isa, Int8Options,
     };
     use std::hint::black_box;
     use std::time::{Duration, Instant};
@@ -56,22 +56,26 @@ mod imp {
             let mut variants = Vec::new();
             for isa in [Int8Isa::Amx, Int8Isa::Avx512Vnni, Int8Isa::Avx2] {
                 if isa.available() {
-                    for fc_single in [false, true] {
-                        variants.push((isa, fc_single));
+                    for fc in FcWeights::ALL {
+                        variants.push((isa, fc));
                     }
                 }
             }
             // Portable only at quick size (slow).
             if n == 32 {
-                variants.push((Int8Isa::Portable, false));
+                variants.push((Int8Isa::Portable, FcWeights::default()));
             }
-            for (isa, fc_single) in variants {
+            for (isa, fc) in variants {
                 let opts = Int8Options {
-                    fc_single,
+                    fc,
                     ..Int8Options::default()
                 };
                 let mut f = CnnInt8Forward::with_options(&model, isa, opts).expect("int8");
-                let fc = if fc_single { "fc1" } else { "fc2" };
+                let fc = match fc {
+                    FcWeights::Single => "fc1",
+                    FcWeights::Int8Residual => "fc2",
+                    FcWeights::Int4Residual => "fc84",
+                };
                 let name = format!("int8_{isa:?}_{fc}");
                 let mut run = || f.forward(black_box(&x), black_box(&mut out)).expect("fwd");
                 g.bench_function(&name, |b| b.iter(&mut run));

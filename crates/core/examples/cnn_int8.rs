@@ -2,7 +2,7 @@
 //! `cargo run --release --example cnn_int8 -- [amx|vnni] [seconds]`.
 use nlwfs_core::cnn::{
     random_int8_test_input, random_model_bytes_calibrated, CnnInt8Forward, CnnMode, CnnModel,
-    Int8Isa, Int8Options,
+    FcWeights, Int8Isa, Int8Options,
 };
 use std::time::Instant;
 
@@ -17,7 +17,7 @@ fn main() {
     let bytes = random_model_bytes_calibrated(n, m, 1, CnnMode::Cnn, "bench", 4).expect("model");
     let model = CnnModel::from_bytes(&bytes, "bench", None).expect("model");
     let opts = Int8Options {
-        fc_single: true,
+        fc: FcWeights::Single,
         ..Int8Options::default()
     };
     let mut f = CnnInt8Forward::with_options(&model, isa, opts).expect("int8");

@@ -910,7 +910,7 @@ mod int8_amx;
 mod int8_x86;
 pub use int8::{
     calibration_clips, calibration_json, random_int8_test_input, random_model_bytes_calibrated,
-    reference_activations, BlockRunner, CnnInt8Forward, Int8Clip, Int8Isa, Int8Options,
+    reference_activations, BlockRunner, CnnInt8Forward, FcWeights, Int8Clip, Int8Isa, Int8Options,
     CALIBRATION_POINTS, FC_BLOCK_ROWS,
 };
 

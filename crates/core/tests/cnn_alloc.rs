@@ -3,7 +3,7 @@
 
 use nlwfs_core::cnn::{
     random_model_bytes, random_model_bytes_calibrated, CnnForward, CnnInt8Forward, CnnIsa, CnnMode,
-    CnnModel, Int8Isa, Int8Options,
+    CnnModel, FcWeights, Int8Isa, Int8Options,
 };
 
 mod common;
@@ -48,9 +48,9 @@ fn cnn_int8_forward_does_not_allocate() {
         bad[3] = f32::NAN;
         let mut out = vec![0f32; m];
         for isa in Int8Isa::ALL {
-            for fc_single in [false, true] {
+            for fc in FcWeights::ALL {
                 let opts = Int8Options {
-                    fc_single,
+                    fc,
                     ..Int8Options::default()
                 };
                 let mut fwd = CnnInt8Forward::with_options(&model, isa, opts).unwrap();

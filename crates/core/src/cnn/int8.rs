@@ -18,8 +18,10 @@
 //! - fc: u8 features x s8 weights, int32 accumulation (wrapping; exact while
 //!   `4 h h * 255 * 127 < 2^31`, i.e. `n <= 256`), then `out = f32(acc) * (s_6 * s_w[m]) + b[m]`
 //!   (a multiplication and an addition, each rounded, no FMA); by default the weights are two
-//!   int8 terms (the per-row quantised weights and their per-row quantised residual, see
-//!   [`Int8Options::fc_single`]), `out = (f32(acc1) s1 + b) + f32(acc2) s2`.
+//!   terms, the per-row int8 weights and their per-row quantised residual in int4 (see
+//!   [`FcWeights`]), `out = (f32(acc1) s1 + b) + f32(acc2) s2`. The int4 residual
+//!   `q2 in [-7, 7]` is stored as the nibble `q2 + 8`, two per byte, and multiplied as such
+//!   (u8 features x 4-bit weights in the same `vpdpbusd`), `acc2 = sum u x - 8 sum x`.
 //!
 //! Rounding is round-half-to-even everywhere. All integer sums are exact (or wrap identically),
 //! so every kernel set ([`Int8Isa`]) gives bit-identical outputs.
@@ -52,8 +54,12 @@ const G1: usize = 2;
 const G32: usize = 3 * CHANNELS / 4;
 /// Extra bytes after the conv1 input buffer (its 8-byte reads pass the last pixel by 2).
 const INPUT_SLACK: usize = 16;
-/// Alignment of the fc rows and of the feature vector (bytes).
-const FC_ALIGN: usize = 64;
+/// Alignment of the fc rows and of the feature vector (bytes; the int4 rows are packed in
+/// groups of 128 weights).
+const FC_ALIGN: usize = 128;
+/// Weights per packed int4 group: byte `i` of a group's 64 bytes holds weight `i` in its low
+/// nibble and weight `64 + i` in its high nibble.
+pub(super) const FC4_GROUP: usize = 128;
 /// Zero bytes after each 32-channel activation buffer (the AMX tile rows read 128 bytes from a
 /// 96-byte window start).
 const ACT_SLACK: usize = 64;
@@ -179,11 +185,34 @@ pub enum Int8Clip {
 pub struct Int8Options {
     /// Activation clips from the calibration.
     pub clip: Int8Clip,
-    /// fc weights as two int8 terms, `w ~ s1 q1 + s2 q2` (`q2` the per-row quantised residual
-    /// `w - s1 q1`): about 15-bit weights at twice the fc cost (still int8 x int8 products,
-    /// int32 sums). The fc weights dominate the int8 error of a trained model (3.5 % of the
-    /// 4.5 % on the quick-size model), so this is the default.
-    pub fc_single: bool,
+    /// Storage of the fc weights (the largest tensor: it is read once per frame).
+    pub fc: FcWeights,
+}
+
+/// How the fully connected layer's weights are stored. The fc weights dominate the int8
+/// error of a trained model with one int8 term (3.5 % of the 4.5 % on the quick-size model),
+/// hence the two-term default; its residual in int4 is 14 times finer than one int8 term and
+/// reads 1.5 times the bytes of one term instead of 2.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum FcWeights {
+    /// One per-row int8 term, `w ~ s1 q1`, `s1 = max|w| / 127` (8-bit weights).
+    Single,
+    /// `w ~ s1 q1 + s2 q2` with `q2` the per-row int8 quantised residual `w - s1 q1`
+    /// (`s2 = max|r| / 127`): about 15-bit weights, twice the bytes of one term.
+    Int8Residual,
+    /// As [`FcWeights::Int8Residual`] with `q2` in int4 (`[-7, 7]`, `s2 = max|r| / 7 <= s1 /
+    /// 14`): about 12-bit weights, 1.5 times the bytes of one term.
+    #[default]
+    Int4Residual,
+}
+
+impl FcWeights {
+    /// Every storage.
+    pub const ALL: [FcWeights; 3] = [
+        FcWeights::Single,
+        FcWeights::Int8Residual,
+        FcWeights::Int4Residual,
+    ];
 }
 
 /// Clip values `[input, conv1, .., conv6]` from the model's `int8_calibration` metadata.
@@ -268,9 +297,12 @@ pub struct CnnInt8Forward {
     head_w: [[i8; CHANNELS]; HEAD_CHANNELS],
     head_bias: [i32; HEAD_CHANNELS],
     head_mult: [f32; HEAD_CHANNELS],
-    /// `[R M][kp]` int8 (`R` = 2 terms, or 1 with `fc_single`), rows zero padded to `kp` (a
-    /// multiple of 64); rows `M ..` are the residual term.
+    /// `[R M][kp]` int8 (`R` = 2 with [`FcWeights::Int8Residual`], else 1), rows zero padded
+    /// to `kp` (a multiple of [`FC_ALIGN`]); rows `M ..` are the residual term.
     fc_w: Vec<i8>,
+    /// With [`FcWeights::Int4Residual`]: the residual term, `[M][kp / 2]` bytes, nibbles
+    /// `q2 + 8` packed by groups of [`FC4_GROUP`] (padding: 8, i.e. zero); else empty.
+    fc_w4: Vec<u8>,
     /// Dequantisation per row, `s_6 * s_w[m]` (`R M`).
     fc_scale: Vec<f32>,
     fc_b: Vec<f32>,
@@ -299,19 +331,45 @@ fn round_clamp(x: f64, lo: f64, hi: f64) -> f64 {
 
 /// Per-output-channel symmetric quantisation of `rows` (each a row of one output channel).
 fn quantise_rows<'a>(rows: impl Iterator<Item = &'a [f32]>) -> (Vec<Vec<i8>>, Vec<f64>) {
+    quantise_rows_to(rows, 127.0)
+}
+
+/// As [`quantise_rows`] to `[-qmax, qmax]`: `s = max|w| / qmax` (1 for an all-zero row).
+fn quantise_rows_to<'a>(
+    rows: impl Iterator<Item = &'a [f32]>,
+    qmax: f64,
+) -> (Vec<Vec<i8>>, Vec<f64>) {
     let mut q = Vec::new();
     let mut scales = Vec::new();
     for r in rows {
         let amax = r.iter().fold(0f64, |m, &v| m.max(f64::from(v).abs()));
-        let s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
+        let s = if amax > 0.0 { amax / qmax } else { 1.0 };
         q.push(
             r.iter()
-                .map(|&v| round_clamp(f64::from(v) / s, -127.0, 127.0) as i8)
+                .map(|&v| round_clamp(f64::from(v) / s, -qmax, qmax) as i8)
                 .collect(),
         );
         scales.push(s);
     }
     (q, scales)
+}
+
+/// Packs int4 rows (values in `[-7, 7]`, each at most `kp` long) as `[rows][kp / 2]` bytes of
+/// nibbles `q + 8`, by groups of [`FC4_GROUP`] weights (the layout of `CnnInt8Forward::fc_w4`).
+pub(super) fn pack_int4_rows(rows: &[Vec<i8>], kp: usize) -> Vec<u8> {
+    debug_assert!(kp % FC4_GROUP == 0);
+    let half = FC4_GROUP / 2;
+    let mut out = vec![0u8; rows.len() * kp / 2];
+    for (row, dst) in rows.iter().zip(out.chunks_exact_mut(kp / 2)) {
+        let nib = |j: usize| (row.get(j).copied().unwrap_or(0) + 8) as u8;
+        for (g, bytes) in dst.chunks_exact_mut(half).enumerate() {
+            for (i, b) in bytes.iter_mut().enumerate() {
+                let j = g * FC4_GROUP + i;
+                *b = nib(j) | (nib(j + half) << 4);
+            }
+        }
+    }
+    out
 }
 
 fn quant_bias(b: f32, s: f64) -> i32 {
@@ -437,7 +495,8 @@ impl CnnInt8Forward {
         let k = HEAD_CHANNELS * h * h;
         let kp = k.div_ceil(FC_ALIGN) * FC_ALIGN;
         let (mut fq, mut fs) = quantise_rows(model.fc_w.chunks_exact(k));
-        if !options.fc_single {
+        let mut fc_w4 = Vec::new();
+        if options.fc != FcWeights::Single {
             let resid: Vec<f32> = model
                 .fc_w
                 .chunks_exact(k)
@@ -448,9 +507,15 @@ impl CnnInt8Forward {
                         .map(move |(&w, &q)| (f64::from(w) - f64::from(q) * sw) as f32)
                 })
                 .collect();
-            let (rq, rs) = quantise_rows(resid.chunks_exact(k));
-            fq.extend(rq);
-            fs.extend(rs);
+            if options.fc == FcWeights::Int8Residual {
+                let (rq, rs) = quantise_rows(resid.chunks_exact(k));
+                fq.extend(rq);
+                fs.extend(rs);
+            } else {
+                let (rq, rs) = quantise_rows_to(resid.chunks_exact(k), 7.0);
+                fc_w4 = pack_int4_rows(&rq, kp);
+                fs.extend(rs);
+            }
         }
         let mut fc_w = vec![0i8; fq.len() * kp];
         for (r, row) in fq.iter().enumerate() {
@@ -473,6 +538,7 @@ impl CnnInt8Forward {
             head_bias,
             head_mult,
             fc_w,
+            fc_w4,
             fc_scale,
             fc_b: model.fc_b.clone(),
             x0,
@@ -581,7 +647,7 @@ impl CnnInt8Forward {
             let p = a as f32 * s;
             *o = p + b;
         }
-        // Residual term (empty with `fc_single`): `(a1 s1 + b) + a2 s2`, each step rounded.
+        // Residual term (empty with `FcWeights::Single`): `(a1 s1 + b) + a2 s2`, each rounded.
         for ((o, &a), &s) in out.iter_mut().zip(acc2).zip(sc2) {
             let p = a as f32 * s;
             *o += p;
@@ -619,23 +685,53 @@ impl CnnInt8Forward {
         let isa = self.isa;
         let kp = self.feat.len();
         let rows = self.acc.len();
+        // Rows `n8 ..` are the packed int4 residual (if any).
+        let n8 = self.fc_w.len() / kp;
         // One block of rows; `acc` is only written through disjoint row ranges.
         let acc = SyncPtr(self.acc.as_mut_ptr());
-        let (w, x) = (&self.fc_w[..], &self.feat[..]);
+        let (w, w4, x) = (&self.fc_w[..], &self.fc_w4[..], &self.feat[..]);
+        // The int4 nibbles carry an offset of 8: `sum (u - 8) x = sum u x - 8 sum x`.
+        let offset = if w4.is_empty() {
+            0
+        } else {
+            x.iter()
+                .fold(0i32, |s, &v| s.wrapping_add(i32::from(v)))
+                .wrapping_mul(8)
+        };
         let block = |r0: usize, r1: usize| {
-            let w = &w[r0 * kp..r1 * kp];
-            // SAFETY: `r0 .. r1` lies within `acc`, and the blocks of one call are disjoint.
-            let acc = unsafe { std::slice::from_raw_parts_mut(acc.get().add(r0), r1 - r0) };
-            match isa {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `with_options` only keeps an ISA the CPU supports.
-                Int8Isa::Avx512Vnni | Int8Isa::Amx => unsafe {
-                    super::int8_x86::fc_vnni(w, x, acc)
-                },
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: as above.
-                Int8Isa::Avx2 => unsafe { super::int8_x86::fc_avx2(w, x, acc) },
-                _ => fc_portable(w, x, acc),
+            let (a0, a1) = (r0.min(n8), r1.min(n8));
+            if a0 < a1 {
+                let w = &w[a0 * kp..a1 * kp];
+                // SAFETY: `a0 .. a1` lies within `acc`; the blocks of one call are disjoint.
+                let acc = unsafe { std::slice::from_raw_parts_mut(acc.get().add(a0), a1 - a0) };
+                match isa {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: `with_options` only keeps an ISA the CPU supports.
+                    Int8Isa::Avx512Vnni | Int8Isa::Amx => unsafe {
+                        super::int8_x86::fc_vnni(w, x, acc)
+                    },
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: as above.
+                    Int8Isa::Avx2 => unsafe { super::int8_x86::fc_avx2(w, x, acc) },
+                    _ => fc_portable(w, x, acc),
+                }
+            }
+            let (b0, b1) = (r0.max(n8), r1.max(n8));
+            if b0 < b1 {
+                let w4 = &w4[(b0 - n8) * kp / 2..(b1 - n8) * kp / 2];
+                // SAFETY: as above (`b0 .. b1` within `acc`).
+                let acc = unsafe { std::slice::from_raw_parts_mut(acc.get().add(b0), b1 - b0) };
+                match isa {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: as above.
+                    Int8Isa::Avx512Vnni | Int8Isa::Amx => unsafe {
+                        super::int8_x86::fc4_vnni(w4, x, offset, acc)
+                    },
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: as above.
+                    Int8Isa::Avx2 => unsafe { super::int8_x86::fc4_avx2(w4, x, offset, acc) },
+                    _ => fc4_portable(w4, x, offset, acc),
+                }
             }
         };
         match runner {
@@ -855,6 +951,25 @@ fn fc_portable(w: &[i8], x: &[u8], acc: &mut [i32]) {
         *a = row.iter().zip(x).fold(0i32, |s, (&w, &x)| {
             s.wrapping_add(i32::from(w) * i32::from(x))
         });
+    }
+}
+
+/// int4 fc accumulators `acc[m] = sum_j u[m, j] x[j] - offset` (wrapping int32), `u` the
+/// nibbles of the packed rows `w4` (`[M][kp / 2]`, see [`pack_int4_rows`]), `offset = 8 sum x`.
+pub(super) fn fc4_portable(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i32]) {
+    let kp = x.len();
+    let half = FC4_GROUP / 2;
+    for (r, a) in acc.iter_mut().enumerate() {
+        let row = &w4[r * kp / 2..(r + 1) * kp / 2];
+        let mut s = 0i32;
+        for (wg, xg) in row.chunks_exact(half).zip(x.chunks_exact(FC4_GROUP)) {
+            for (i, &b) in wg.iter().enumerate() {
+                let lo = i32::from(b & 15) * i32::from(xg[i]);
+                let hi = i32::from(b >> 4) * i32::from(xg[half + i]);
+                s = s.wrapping_add(lo).wrapping_add(hi);
+            }
+        }
+        *a = s.wrapping_sub(offset);
     }
 }
 

@@ -1,4 +1,5 @@
 use super::*;
+use super::int8::{fc4_portable, pack_int4_rows, FC4_GROUP};
 
 const HASH: &str = "0123456789abcdef";
 
@@ -20,8 +21,8 @@ fn rel_rms(a: &[f32], b: &[f32]) -> f64 {
 fn all_options() -> Vec<Int8Options> {
     let mut v = Vec::new();
     for clip in [Int8Clip::Absmax, Int8Clip::Percentile] {
-        for fc_single in [false, true] {
-            v.push(Int8Options { clip, fc_single });
+        for fc in FcWeights::ALL {
+            v.push(Int8Options { clip, fc });
         }
     }
     v
@@ -128,9 +129,9 @@ fn amx_bit_identical_to_portable_and_vnni() {
         (33, 5, 25),
     ] {
         let model = calibrated(n, m, seed);
-        for fc_single in [false, true] {
+        for fc in FcWeights::ALL {
             let opts = Int8Options {
-                fc_single,
+                fc,
                 ..Int8Options::default()
             };
             let mut fwds: Vec<CnnInt8Forward> =
@@ -310,7 +311,7 @@ fn unusable_calibration_is_an_error() {
         };
         let opts = Int8Options {
             clip,
-            fc_single: false,
+            ..Int8Options::default()
         };
         let r = CnnInt8Forward::with_options(&with(Some(&w.to_string())), Int8Isa::Portable, opts);
         assert!(r.is_err(), "{point}.{key} = {val} accepted");
@@ -327,7 +328,7 @@ fn unusable_calibration_is_an_error() {
         Int8Isa::Portable,
         Int8Options {
             clip: Int8Clip::Percentile,
-            fc_single: false
+            ..Int8Options::default()
         }
     )
     .is_err());
@@ -532,6 +533,91 @@ fn vector_input_quantisation_matches_portable() {
         for (k, (&a, &b)) in row.iter().zip(&ry).enumerate() {
             assert_eq!(got[2 * k], super::int8::quantise_input(a, s), "{a}");
             assert_eq!(got[2 * k + 1], super::int8::quantise_input(b, s), "{b}");
+        }
+    }
+}
+
+/// The fc output error of each weight storage, against the exact fc of the same int8
+/// features: about the weight step, `s1 / 2` (one int8 term), `s1 / 28` (int4 residual),
+/// `s1 / 508` (int8 residual), relative to the step of one term.
+#[test]
+fn fc_storage_error_follows_its_weight_step() {
+    let (n, m) = (32, 216);
+    let model = calibrated(n, m, 31);
+    let h = feature_size(n);
+    let k = HEAD_CHANNELS * h * h;
+    let mut err = Vec::new();
+    for fc in FcWeights::ALL {
+        let opts = Int8Options {
+            fc,
+            ..Int8Options::default()
+        };
+        let s6 = calibration_clips(&model, opts.clip).unwrap()[6] / 255.0;
+        let mut q = CnnInt8Forward::with_options(&model, Int8Isa::detect(), opts).unwrap();
+        let (mut e2, mut r2) = (0f64, 0f64);
+        for s in 0..8 {
+            let x = random_int8_test_input(n, 7000 + s);
+            let mut out = vec![0f32; m];
+            q.forward(&x, &mut out).unwrap();
+            assert!(q.feat[..k].iter().any(|&v| v > 0), "dead features");
+            for (r, &o) in out.iter().enumerate() {
+                let w = &model.fc_w[r * k..(r + 1) * k];
+                let dot: f64 = w
+                    .iter()
+                    .zip(&q.feat)
+                    .map(|(&w, &f)| f64::from(w) * f64::from(f))
+                    .sum();
+                let exact = s6 * dot + f64::from(model.fc_b[r]);
+                e2 += (f64::from(o) - exact).powi(2);
+                r2 += exact * exact;
+            }
+        }
+        let e = (e2 / r2).sqrt();
+        eprintln!("{fc:?}: fc relative RMS error {e:.3e}");
+        err.push(e);
+    }
+    let [single, int8r, int4r] = [err[0], err[1], err[2]];
+    // Expected ratio single / int4 residual: about 14 (the ratio of their steps).
+    assert!(int4r < single / 8.0, "int4 residual {int4r:e} vs single {single:e}");
+    assert!(int4r > single / 30.0, "int4 residual {int4r:e} suspiciously small");
+    assert!(int8r < int4r / 4.0, "int8 residual {int8r:e} vs int4 {int4r:e}");
+}
+
+/// The packed int4 rows hold every value of `[-7, 7]` at its place (nibble `q + 8`), and the
+/// padding reads as zero.
+#[test]
+fn int4_rows_pack_every_value_in_place() {
+    let kp = 2 * FC4_GROUP;
+    let row: Vec<i8> = (0..kp - 5).map(|j| (j % 15) as i8 - 7).collect();
+    let packed = pack_int4_rows(std::slice::from_ref(&row), kp);
+    assert_eq!(packed.len(), kp / 2);
+    for j in 0..kp {
+        let (g, i) = (j / FC4_GROUP, j % FC4_GROUP);
+        let byte = packed[g * FC4_GROUP / 2 + i % (FC4_GROUP / 2)];
+        let nib = if i < FC4_GROUP / 2 { byte & 15 } else { byte >> 4 };
+        let want = row.get(j).copied().unwrap_or(0);
+        assert_eq!(nib as i8 - 8, want, "weight {j}");
+    }
+    // The kernels agree with the unpacked dot product, offset included.
+    let x: Vec<u8> = (0..kp).map(|j| ((j * 97) % 256) as u8).collect();
+    let offset = 8 * x.iter().map(|&v| i32::from(v)).sum::<i32>();
+    let want: i32 = row.iter().zip(&x).map(|(&w, &v)| i32::from(w) * i32::from(v)).sum();
+    let mut acc = [0i32];
+    fc4_portable(&packed, &x, offset, &mut acc);
+    assert_eq!(acc[0], want);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if Int8Isa::Avx2.available() {
+            let mut a = [0i32];
+            // SAFETY: AVX2 is available.
+            unsafe { super::int8_x86::fc4_avx2(&packed, &x, offset, &mut a) };
+            assert_eq!(a[0], want);
+        }
+        if Int8Isa::Avx512Vnni.available() {
+            let mut a = [0i32];
+            // SAFETY: AVX-512 VNNI is available.
+            unsafe { super::int8_x86::fc4_vnni(&packed, &x, offset, &mut a) };
+            assert_eq!(a[0], want);
         }
     }
 }

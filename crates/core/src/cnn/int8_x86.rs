@@ -294,6 +294,114 @@ fn fc_rows_vnni<const R: usize>(w: &[i8], x: &[u8], acc: &mut [i32], r: usize) {
     }
 }
 
+/// int4 fc accumulators `acc[m] = sum_j u[m, j] x[j] - offset` (wrapping int32), VNNI; `w4`
+/// is `[M][kp / 2]` packed nibbles (groups of `FC4_GROUP` weights: byte `i` holds weights `i`
+/// and `64 + i`), `kp` a multiple of 128. Four rows at a time share the loads of `x`; the low
+/// and high nibbles feed separate accumulators.
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+pub(super) fn fc4_vnni(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i32]) {
+    let (kp, m) = (x.len(), acc.len());
+    assert!(kp % super::int8::FC4_GROUP == 0 && w4.len() == m * kp / 2);
+    let mut r = 0;
+    while r + 4 <= m {
+        fc4_rows_vnni::<4>(w4, x, offset, acc, r);
+        r += 4;
+    }
+    while r < m {
+        fc4_rows_vnni::<1>(w4, x, offset, acc, r);
+        r += 1;
+    }
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+#[inline]
+fn fc4_rows_vnni<const R: usize>(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i32], r: usize) {
+    let kp = x.len();
+    let half = kp / 2;
+    assert!((r + R) * half <= w4.len() && r + R <= acc.len());
+    let mask = _mm512_set1_epi8(0x0f);
+    let mut lo = [_mm512_setzero_si512(); R];
+    let mut hi = [_mm512_setzero_si512(); R];
+    let mut j = 0;
+    while j < kp {
+        // SAFETY: j + 128 <= kp (kp is a multiple of 128); row bytes (r + q) * half + j / 2
+        // .. + 64 are within w4 (rows r .. r + R).
+        unsafe {
+            let x0 = _mm512_loadu_si512(x.as_ptr().add(j) as *const _);
+            let x1 = _mm512_loadu_si512(x.as_ptr().add(j + 64) as *const _);
+            for q in 0..R {
+                let v = _mm512_loadu_si512(w4.as_ptr().add((r + q) * half + j / 2) as *const _);
+                let l = _mm512_and_si512(v, mask);
+                let h = _mm512_and_si512(_mm512_srli_epi16::<4>(v), mask);
+                lo[q] = _mm512_dpbusd_epi32(lo[q], x0, l);
+                hi[q] = _mm512_dpbusd_epi32(hi[q], x1, h);
+            }
+        }
+        j += 128;
+    }
+    for q in 0..R {
+        let s = _mm512_reduce_add_epi32(_mm512_add_epi32(lo[q], hi[q]));
+        acc[r + q] = s.wrapping_sub(offset);
+    }
+}
+
+/// As [`fc4_vnni`] with AVX2.
+#[target_feature(enable = "avx2")]
+pub(super) fn fc4_avx2(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i32]) {
+    let (kp, m) = (x.len(), acc.len());
+    assert!(kp % super::int8::FC4_GROUP == 0 && w4.len() == m * kp / 2);
+    let mut r = 0;
+    while r + 4 <= m {
+        fc4_rows_avx2::<4>(w4, x, offset, acc, r);
+        r += 4;
+    }
+    while r < m {
+        fc4_rows_avx2::<1>(w4, x, offset, acc, r);
+        r += 1;
+    }
+}
+
+#[target_feature(enable = "avx2")]
+#[inline]
+fn fc4_rows_avx2<const R: usize>(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i32], r: usize) {
+    let kp = x.len();
+    let half = kp / 2;
+    assert!((r + R) * half <= w4.len() && r + R <= acc.len());
+    let mask = _mm_set1_epi8(0x0f);
+    let mut s = [_mm256_setzero_si256(); R];
+    let mut j = 0;
+    while j < kp {
+        // 16 packed bytes at a time: weights j .. j + 16 and j + 64 .. j + 80 of a group.
+        for c in 0..4 {
+            let k = j + 16 * c;
+            // SAFETY: k + 80 <= j + 128 <= kp; row bytes (r + q) * half + k - j / 2 + 16 are
+            // within the row's group (rows r .. r + R within w4).
+            unsafe {
+                let x0 = _mm256_cvtepu8_epi16(_mm_loadu_si128(x.as_ptr().add(k) as *const _));
+                let x1 = _mm256_cvtepu8_epi16(_mm_loadu_si128(x.as_ptr().add(k + 64) as *const _));
+                for q in 0..R {
+                    let p = w4.as_ptr().add((r + q) * half + j / 2 + 16 * c);
+                    let v = _mm_loadu_si128(p as *const _);
+                    let l = _mm256_cvtepu8_epi16(_mm_and_si128(v, mask));
+                    let h = _mm256_cvtepu8_epi16(_mm_and_si128(_mm_srli_epi16::<4>(v), mask));
+                    let t = _mm256_add_epi32(_mm256_madd_epi16(x0, l), _mm256_madd_epi16(x1, h));
+                    s[q] = _mm256_add_epi32(s[q], t);
+                }
+            }
+        }
+        j += 128;
+    }
+    for q in 0..R {
+        let v = _mm_add_epi32(
+            _mm256_castsi256_si128(s[q]),
+            _mm256_extracti128_si256::<1>(s[q]),
+        );
+        let v = _mm_add_epi32(v, _mm_shuffle_epi32::<0b01_00_11_10>(v));
+        let v = _mm_add_epi32(v, _mm_shuffle_epi32::<0b10_11_00_01>(v));
+        acc[r + q] = _mm_cvtsi128_si32(v).wrapping_sub(offset);
+    }
+}
+
 /// As [`fc_vnni`] with AVX2 (`kp` a multiple of 16).
 #[target_feature(enable = "avx2")]
 pub(super) fn fc_avx2(w: &[i8], x: &[u8], acc: &mut [i32]) {
