@@ -357,7 +357,7 @@ fn quantise_rows_to<'a>(
 /// Packs int4 rows (values in `[-7, 7]`, each at most `kp` long) as `[rows][kp / 2]` bytes of
 /// nibbles `q + 8`, by groups of [`FC4_GROUP`] weights (the layout of `CnnInt8Forward::fc_w4`).
 pub(super) fn pack_int4_rows(rows: &[Vec<i8>], kp: usize) -> Vec<u8> {
-    debug_assert!(kp % FC4_GROUP == 0);
+    debug_assert!(kp.is_multiple_of(FC4_GROUP));
     let half = FC4_GROUP / 2;
     let mut out = vec![0u8; rows.len() * kp / 2];
     for (row, dst) in rows.iter().zip(out.chunks_exact_mut(kp / 2)) {

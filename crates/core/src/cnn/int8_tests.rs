@@ -1,5 +1,5 @@
-use super::*;
 use super::int8::{fc4_portable, pack_int4_rows, FC4_GROUP};
+use super::*;
 
 const HASH: &str = "0123456789abcdef";
 
@@ -578,9 +578,18 @@ fn fc_storage_error_follows_its_weight_step() {
     }
     let [single, int8r, int4r] = [err[0], err[1], err[2]];
     // Expected ratio single / int4 residual: about 14 (the ratio of their steps).
-    assert!(int4r < single / 8.0, "int4 residual {int4r:e} vs single {single:e}");
-    assert!(int4r > single / 30.0, "int4 residual {int4r:e} suspiciously small");
-    assert!(int8r < int4r / 4.0, "int8 residual {int8r:e} vs int4 {int4r:e}");
+    assert!(
+        int4r < single / 8.0,
+        "int4 residual {int4r:e} vs single {single:e}"
+    );
+    assert!(
+        int4r > single / 30.0,
+        "int4 residual {int4r:e} suspiciously small"
+    );
+    assert!(
+        int8r < int4r / 4.0,
+        "int8 residual {int8r:e} vs int4 {int4r:e}"
+    );
 }
 
 /// The packed int4 rows hold every value of `[-7, 7]` at its place (nibble `q + 8`), and the
@@ -594,14 +603,22 @@ fn int4_rows_pack_every_value_in_place() {
     for j in 0..kp {
         let (g, i) = (j / FC4_GROUP, j % FC4_GROUP);
         let byte = packed[g * FC4_GROUP / 2 + i % (FC4_GROUP / 2)];
-        let nib = if i < FC4_GROUP / 2 { byte & 15 } else { byte >> 4 };
+        let nib = if i < FC4_GROUP / 2 {
+            byte & 15
+        } else {
+            byte >> 4
+        };
         let want = row.get(j).copied().unwrap_or(0);
         assert_eq!(nib as i8 - 8, want, "weight {j}");
     }
     // The kernels agree with the unpacked dot product, offset included.
     let x: Vec<u8> = (0..kp).map(|j| ((j * 97) % 256) as u8).collect();
     let offset = 8 * x.iter().map(|&v| i32::from(v)).sum::<i32>();
-    let want: i32 = row.iter().zip(&x).map(|(&w, &v)| i32::from(w) * i32::from(v)).sum();
+    let want: i32 = row
+        .iter()
+        .zip(&x)
+        .map(|(&w, &v)| i32::from(w) * i32::from(v))
+        .sum();
     let mut acc = [0i32];
     fc4_portable(&packed, &x, offset, &mut acc);
     assert_eq!(acc[0], want);

@@ -301,7 +301,7 @@ fn fc_rows_vnni<const R: usize>(w: &[i8], x: &[u8], acc: &mut [i32], r: usize) {
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 pub(super) fn fc4_vnni(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i32]) {
     let (kp, m) = (x.len(), acc.len());
-    assert!(kp % super::int8::FC4_GROUP == 0 && w4.len() == m * kp / 2);
+    assert!(kp.is_multiple_of(super::int8::FC4_GROUP) && w4.len() == m * kp / 2);
     let mut r = 0;
     while r + 4 <= m {
         fc4_rows_vnni::<4>(w4, x, offset, acc, r);
@@ -349,7 +349,7 @@ fn fc4_rows_vnni<const R: usize>(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i3
 #[target_feature(enable = "avx2")]
 pub(super) fn fc4_avx2(w4: &[u8], x: &[u8], offset: i32, acc: &mut [i32]) {
     let (kp, m) = (x.len(), acc.len());
-    assert!(kp % super::int8::FC4_GROUP == 0 && w4.len() == m * kp / 2);
+    assert!(kp.is_multiple_of(super::int8::FC4_GROUP) && w4.len() == m * kp / 2);
     let mut r = 0;
     while r + 4 <= m {
         fc4_rows_avx2::<4>(w4, x, offset, acc, r);
