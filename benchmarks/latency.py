@@ -16,7 +16,8 @@ inside the timed call):
 * ``ORT fp32``: the exported ``.onnx`` in ONNX Runtime + ``torch.mv``;
 * ``ORT int8``: that model quantised by ``onnxruntime.quantization.quantize_static`` (QDQ,
   int8 activations and per-channel int8 weights, MinMax calibration on simulated frames)
-  + ``torch.mv``.
+  + ``torch.mv``, and + numpy ``R @ v`` (``ORT int8 + numpy``: numpy's BLAS is the faster MVM
+  where PyTorch's MKL is slow, e.g. on AMD CPUs).
 
 The MVM alone is timed too: numpy ``R @ v``, ``torch.mv`` and ``nlwfs.Reconstructor.from_mvm``.
 PyTorch threads (``torch.set_num_threads``), ORT ``intra_op_num_threads``, the numpy BLAS
@@ -361,6 +362,23 @@ def make_contenders(ctx: dict[str, Any], notes: list[str]) -> list[Contender]:
                     return y + torch_mvm(i).numpy()
 
             out.append(Contender(label, "cnn+mvm", t, run_ort, torch_threads(t)))
+            if label.startswith("ORT int8"):
+                # The same ORT int8 network with numpy's R @ v, where numpy's BLAS beats
+                # torch.mv (OpenBLAS vs MKL on AMD CPUs, for one).
+                def run_ort_np(i: int, sess=sess) -> np.ndarray:
+                    y = sess.run(["coefficients"], {"measurements": x_np[i]})[0][0]
+                    return y + r_np @ flat_np[i][idx]
+
+                out.append(
+                    Contender(
+                        "ORT int8 + numpy",
+                        "cnn+mvm",
+                        t,
+                        run_ort_np,
+                        (lambda t=t: blas(t)),
+                        "" if blas.ok else "BLAS threads not set (default pool)",
+                    )
+                )
 
         # -- the MVM alone -------------------------------------------------------------------
         only = nlwfs.Reconstructor.from_mvm(ctx["mvm"], threads=t)
@@ -728,11 +746,14 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
             if r["group"] == "cnn+mvm" and r["name"].startswith("nlwfs") and r["threads"] == t
         )
         ort8 = p50("ORT int8 + mv", t)
+        ort8np = p50("ORT int8 + numpy", t)
         ratios[f"{t}t"] = {
             "nlwfs_best": best[1],
             "nlwfs_best_p50_us": best[0],
             "ort_int8_p50_us": ort8,
             "speedup_vs_ort_int8": (ort8 / best[0]) if ort8 else None,
+            "ort_int8_numpy_p50_us": ort8np,
+            "speedup_vs_ort_int8_numpy": (ort8np / best[0]) if ort8np else None,
             "speedup_vs_torch_eager": (p50("torch eager + mv", t) or 0) / best[0],
         }
 
@@ -779,10 +800,13 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
         q = ratios[f"{t}t"]
         s8 = q["speedup_vs_ort_int8"]
         s8t = f"{s8:.1f}x" if s8 else "n/a"
+        s8n = q["speedup_vs_ort_int8_numpy"]
+        s8nt = f"{s8n:.1f}x" if s8n else "n/a"
         print(
             f"{t} thread(s): best nlwfs CNN+MVM ({q['nlwfs_best']}) p50 "
             f"{q['nlwfs_best_p50_us']:,.1f} us; vs ORT int8 + torch.mv {s8t}, "
-            f"vs torch eager + mv {q['speedup_vs_torch_eager']:.1f}x"
+            f"vs ORT int8 + numpy {s8nt}, vs torch eager + mv "
+            f"{q['speedup_vs_torch_eager']:.1f}x"
         )
     for note in notes:
         print(f"note: {note}")

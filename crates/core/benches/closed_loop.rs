@@ -4,8 +4,9 @@
 //! and int16-factored (`G^-1 (A^T s)`, what `nlwfs reproduce` uses).
 //!
 //! Run: `cargo bench -p nlwfs-core --bench closed_loop`. Each criterion iteration is one loop
-//! iteration: a sample of `k` iterations is one `run_with` of `k` steps on a screen that
-//! keeps flowing, so the per-run setup (a few buffers) is in the fit's intercept, not its slope.
+//! iteration: a sample of `k` iterations is a `run_with` of `k + FIXED` steps minus one of
+//! `FIXED` steps, on a screen that keeps flowing (criterion's fit has no intercept, so the
+//! per-run setup must cancel in the sample itself).
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nlwfs_core::atmosphere::Atmosphere;
@@ -16,6 +17,9 @@ use nlwfs_core::mvm::{
 };
 use nlwfs_core::{SimConfig, Simulator};
 use std::time::{Duration, Instant};
+
+/// Steps of the run subtracted from every sample.
+const FIXED: usize = 20;
 
 struct Fast(FastMvm);
 impl Reconstructor for Fast {
@@ -68,15 +72,21 @@ fn bench(c: &mut Criterion) {
         let mut atm = Atmosphere::new(&base, 1).expect("atmosphere");
         g.bench_function(format!("iteration_{name}"), |b| {
             b.iter_custom(|iters| {
-                let cfg = SimConfig {
-                    iterations: iters as usize,
-                    ..base.clone()
+                let mut run = |steps: usize| {
+                    let cfg = SimConfig {
+                        iterations: steps,
+                        ..base.clone()
+                    };
+                    let runner = LoopRunner::new(&sim, &cfg, Some(1e6)).expect("runner");
+                    let t0 = Instant::now();
+                    pool.install(|| runner.run_with(&mut atm, rec.as_mut(), 0, 0))
+                        .expect("loop");
+                    t0.elapsed()
                 };
-                let runner = LoopRunner::new(&sim, &cfg, Some(1e6)).expect("runner");
-                let t0 = Instant::now();
-                pool.install(|| runner.run_with(&mut atm, rec.as_mut(), 0, 0))
-                    .expect("loop");
-                t0.elapsed()
+                // The marginal cost of `iters` steps: a run of `iters + FIXED` steps minus one
+                // of `FIXED`, so that the per-run setup (buffers, first touches) cancels.
+                let long = run(iters as usize + FIXED);
+                long.saturating_sub(run(FIXED))
             })
         });
     }
