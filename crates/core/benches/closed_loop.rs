@@ -10,30 +10,16 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nlwfs_core::atmosphere::Atmosphere;
-use nlwfs_core::closed_loop::{LoopInput, LoopRunner, Reconstructor};
+use nlwfs_core::closed_loop::{LoopRunner, Reconstructor};
 use nlwfs_core::mvm::{
-    simulator_interaction_matrix, y_column_major_order, FactoredMvm, FactoredOptions, FastMvm,
-    FastMvmOptions, Mvm, Precision,
+    simulator_interaction_matrix, y_column_major_order, FactoredOptions, FastMvmOptions, Mvm,
+    Precision,
 };
 use nlwfs_core::{SimConfig, Simulator};
 use std::time::{Duration, Instant};
 
 /// Steps of the run subtracted from every sample.
 const FIXED: usize = 20;
-
-struct Fast(FastMvm);
-impl Reconstructor for Fast {
-    fn reconstruct(&mut self, i: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
-        self.0.apply(i.vector, out)
-    }
-}
-
-struct Factored(FactoredMvm);
-impl Reconstructor for Factored {
-    fn reconstruct(&mut self, i: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
-        self.0.apply(i.vector, out)
-    }
-}
 
 fn bench(c: &mut Criterion) {
     let base = SimConfig {
@@ -51,12 +37,12 @@ fn bench(c: &mut Criterion) {
             precision,
             ..FastMvmOptions::default()
         };
-        recs.push((name, Box::new(Fast(mvm.fast(opts).expect("fast mvm")))));
+        recs.push((name, Box::new(mvm.fast(opts).expect("fast mvm"))));
     }
     let f = mvm
         .factored(Some(&order), FactoredOptions::default())
         .expect("factored");
-    recs.push(("mvm_int16_factored", Box::new(Factored(f))));
+    recs.push(("mvm_int16_factored", Box::new(f)));
     // One core, as the target (rayon is not used inside one iteration, but be sure).
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(1)

@@ -1,27 +1,13 @@
 //! Time per closed-loop iteration at paper size on one core, MVM in fp32, int16 and
 //! int16-factored (the best of `reps` runs of 300 iterations each):
 //! `cargo run --release -p nlwfs-core --example loop_timing -- [reps]`.
-use nlwfs_core::closed_loop::{LoopInput, LoopRunner, Reconstructor};
+use nlwfs_core::closed_loop::{LoopRunner, Reconstructor};
 use nlwfs_core::mvm::{
-    simulator_interaction_matrix, y_column_major_order, FactoredMvm, FactoredOptions, FastMvm,
-    FastMvmOptions, Mvm, Precision,
+    simulator_interaction_matrix, y_column_major_order, FactoredOptions, FastMvmOptions, Mvm,
+    Precision,
 };
 use nlwfs_core::{SimConfig, Simulator};
 use std::time::Instant;
-
-struct Fast(FastMvm);
-impl Reconstructor for Fast {
-    fn reconstruct(&mut self, i: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
-        self.0.apply(i.vector, out)
-    }
-}
-
-struct Factored(FactoredMvm);
-impl Reconstructor for Factored {
-    fn reconstruct(&mut self, i: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
-        self.0.apply(i.vector, out)
-    }
-}
 
 fn main() {
     let reps: usize = std::env::args()
@@ -51,12 +37,12 @@ fn main() {
                 ..FastMvmOptions::default()
             })
             .unwrap();
-        recs.push((format!("{prec:?}"), Box::new(Fast(f))));
+        recs.push((format!("{prec:?}"), Box::new(f)));
     }
     let f = mvm
         .factored(Some(&order), FactoredOptions::default())
         .unwrap();
-    recs.push(("int16-factored".into(), Box::new(Factored(f))));
+    recs.push(("int16-factored".into(), Box::new(f)));
     for (name, rec) in recs.iter_mut() {
         let mut best = f64::INFINITY;
         let mut strehl = 0.0;

@@ -105,6 +105,20 @@ impl Reconstructor for OracleReconstructor {
     }
 }
 
+/// The dense MVM applier as a loop reconstructor: `c_hat = R s` on the measurement vector.
+impl Reconstructor for crate::mvm::FastMvm {
+    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
+        self.apply(input.vector, out)
+    }
+}
+
+/// The factored MVM as a loop reconstructor: `c_hat = G^-1 (A^T s)` on the measurement vector.
+impl Reconstructor for crate::mvm::FactoredMvm {
+    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
+        self.apply(input.vector, out)
+    }
+}
+
 /// Per-step record of one closed-loop run.
 #[derive(Debug, Clone, Default)]
 pub struct LoopTrace {
@@ -346,6 +360,30 @@ mod tests {
             (s_end - s_fit).abs() < 0.01,
             "loop {s_end} vs fitting {s_fit}"
         );
+    }
+
+    #[test]
+    fn mvm_appliers_close_the_loop() {
+        // The dense and the factored MVM used directly as loop reconstructors: both lift the
+        // Strehl far above the open loop's, and agree with each other.
+        use crate::mvm::{simulator_interaction_matrix, FactoredOptions, FastMvmOptions, Mvm};
+        let cfg = SimConfig {
+            r0_m: 0.3,
+            iterations: 60,
+            ..small()
+        };
+        let sim = Simulator::new(&cfg).unwrap();
+        let runner = LoopRunner::new(&sim, &cfg, None).unwrap();
+        let mvm = Mvm::with_alpha(simulator_interaction_matrix(&sim, 0.3).unwrap(), 0.1).unwrap();
+        let mut fast = mvm.fast(FastMvmOptions::default()).unwrap();
+        let mut fact = mvm.factored(None, FactoredOptions::default()).unwrap();
+        let open = runner.run(&mut Zero, 5, 0).unwrap();
+        let a = runner.run(&mut fast, 5, 0).unwrap();
+        let b = runner.run(&mut fact, 5, 0).unwrap();
+        let tail = |t: &LoopTrace| t.strehl[40..].iter().sum::<f32>() / 20.0;
+        let (so, sa, sb) = (tail(&open), tail(&a), tail(&b));
+        assert!(sa > so + 0.2, "dense MVM {sa} vs open loop {so}");
+        assert!((sa - sb).abs() < 0.01, "dense {sa} vs factored {sb}");
     }
 
     #[test]
