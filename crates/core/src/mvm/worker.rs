@@ -1,13 +1,19 @@
 //! A [`FactoredMvm`] on a persistent worker thread, so that the MVM of one frame runs while the
 //! calling thread does other work of the same frame (the CNN of CNN+MVM).
 //!
-//! [`MvmWorker::apply_overlapped`] publishes the call to the worker and runs `work` on the
-//! caller. Whoever of the two claims the call first (one atomic compare-exchange) computes it:
-//! normally the worker, while `work` runs; if the worker has not started by the time `work`
-//! returns (parked, or descheduled on a busy machine), the caller computes it itself, so a slow
-//! worker costs at most the one-thread time. The worker busy-waits for the next call for `spin`
-//! after each one (yielding now and then), then parks. No heap allocation, lock or thread
-//! spawn per call.
+//! [`MvmWorker::apply_overlapped`] copies the input into the worker's own buffer, publishes the
+//! call and runs `work` on the caller. Whoever of the two claims the call first (one atomic
+//! compare-exchange) computes it: normally the worker, while `work` runs; if the worker has not
+//! started by the time `work` returns (parked, or descheduled on a busy machine), the caller
+//! computes it itself. If the worker has claimed the call but not finished it within its
+//! patience (twice its usual time plus [`PATIENCE_SLACK`] after the call was published: it was
+//! descheduled mid-call), the caller computes it too, from its own copy of the weights, and
+//! the worker's late result is dropped; until the worker is done with that call, the calls
+//! run on the caller alone. Nothing of the caller's is ever borrowed by the worker, so a worker
+//! descheduled mid-MVM costs the caller at most its patience plus one MVM, not the length of
+//! the preemption (a block of shared work, below, that the worker holds when it is descheduled
+//! is still waited for). Either way the result has the same bits. The worker busy-waits for the next call for `spin` after each one
+//! (yielding now and then), then parks. No heap allocation, lock or thread spawn per call.
 //!
 //! While it spins between calls the worker also takes blocks of other work that the caller
 //! shares through an [`MvmHelper`] (in CNN+MVM: blocks of the int8 CNN's conv3..conv5 and fc).
@@ -18,6 +24,7 @@
 use super::factored::FactoredMvm;
 use crate::cnn::BlockRunner;
 use crate::error::{Error, Result};
+use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicU8, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -26,6 +33,9 @@ use std::time::{Duration, Instant};
 /// Call status codes.
 const OK: u8 = 0;
 const FAILED: u8 = 1;
+
+/// Added to twice the worker's usual MVM time to give its patience (see the module docs).
+pub const PATIENCE_SLACK: Duration = Duration::from_micros(50);
 
 struct Shared {
     mvm: FactoredMvm,
@@ -37,8 +47,14 @@ struct Shared {
     done: AtomicU64,
     /// Status of the latest finished call.
     status: AtomicU8,
-    job_s: AtomicPtr<f32>,
-    job_out: AtomicPtr<f32>,
+    /// The input of the latest published call (`n_cols`): written by the caller only while
+    /// the worker holds no call, read by the worker only after claiming the call.
+    input: UnsafeCell<Vec<f32>>,
+    /// The worker's result (`n_rows`): written by the worker during a call it claimed, read by
+    /// the caller only once `done` has reached that call (and never for an abandoned one).
+    result: UnsafeCell<Vec<f32>>,
+    /// Wall time of the worker's latest MVM (ns).
+    last_ns: AtomicU64,
     sleeping: AtomicBool,
     stop: AtomicBool,
     spin: Duration,
@@ -50,7 +66,17 @@ struct Shared {
     help_job: AtomicPtr<()>,
     /// Set by the worker while it may claim or run a block of a shared job.
     helping: AtomicBool,
+    /// Test hook: the worker waits while this is set, after claiming a call.
+    #[cfg(test)]
+    stall: AtomicBool,
 }
+
+// SAFETY: everything but `input` and `result` is atomic or immutable (`FactoredMvm` is `Sync`);
+// those two are only touched under the call protocol described at their fields: the caller
+// writes `input` only when the worker holds no call (it finished or skipped every call it
+// could claim, see `MvmWorker::abandoned`), and reads `result` only for a call the worker
+// finished, before it publishes another.
+unsafe impl Sync for Shared {}
 
 /// `help_next` when no job is shared.
 const NO_HELP: usize = usize::MAX;
@@ -146,6 +172,13 @@ pub struct MvmWorker {
     shared: Arc<Shared>,
     handle: Option<JoinHandle<()>>,
     gen: u64,
+    /// The caller's own applier (same weights, its own scratch).
+    local: FactoredMvm,
+    /// A call the worker claimed and the caller stopped waiting for: until `done` reaches it,
+    /// the worker is busy and calls run on the caller.
+    abandoned: Option<u64>,
+    /// Smoothed wall time of the worker's MVM (ns).
+    usual_ns: f64,
 }
 
 impl std::fmt::Debug for MvmWorker {
@@ -159,14 +192,26 @@ impl std::fmt::Debug for MvmWorker {
 impl MvmWorker {
     /// Moves `mvm` to a new worker thread that spins for `spin` after each call before parking.
     pub fn new(mvm: FactoredMvm, spin: Duration) -> Result<Self> {
+        let local = mvm.try_clone()?;
+        let (n, m) = (mvm.n_cols(), mvm.n_rows());
+        // The patience starts from the best of three calls here.
+        let mut out = vec![0f32; m];
+        let zeros = vec![0f32; n];
+        let mut best = f64::INFINITY;
+        for _ in 0..3 {
+            let t = Instant::now();
+            local.apply(&zeros, &mut out)?;
+            best = best.min(t.elapsed().as_nanos() as f64);
+        }
         let shared = Arc::new(Shared {
             mvm,
             seq: AtomicU64::new(0),
             claim: AtomicU64::new(0),
             done: AtomicU64::new(0),
             status: AtomicU8::new(OK),
-            job_s: AtomicPtr::new(std::ptr::null_mut()),
-            job_out: AtomicPtr::new(std::ptr::null_mut()),
+            input: UnsafeCell::new(zeros),
+            result: UnsafeCell::new(out),
+            last_ns: AtomicU64::new(0),
             sleeping: AtomicBool::new(false),
             stop: AtomicBool::new(false),
             spin,
@@ -175,6 +220,8 @@ impl MvmWorker {
             help_done: AtomicUsize::new(0),
             help_job: AtomicPtr::new(std::ptr::null_mut()),
             helping: AtomicBool::new(false),
+            #[cfg(test)]
+            stall: AtomicBool::new(false),
         });
         let sh = shared.clone();
         let handle = std::thread::Builder::new()
@@ -185,6 +232,9 @@ impl MvmWorker {
             shared,
             handle: Some(handle),
             gen: 0,
+            local,
+            abandoned: None,
+            usual_ns: best,
         })
     }
 
@@ -228,15 +278,25 @@ impl MvmWorker {
             .handle
             .as_ref()
             .ok_or_else(|| Error::value("mvm worker", "stopped"))?;
+        if let Some(p) = self.abandoned {
+            if sh.done.load(Ordering::Acquire) < p {
+                // The worker is still on a call it was too late for: this one runs here.
+                let t = work();
+                return self.local.apply(s, out).map(|()| t);
+            }
+            self.abandoned = None;
+        }
         let gen = self.gen + 1;
-        sh.job_s.store(s.as_ptr() as *mut f32, Ordering::Relaxed);
-        sh.job_out.store(out.as_mut_ptr(), Ordering::Relaxed);
-        // Publishes the job (the SeqCst store orders the pointer stores before it).
+        // SAFETY: the worker holds no call (`abandoned` is clear: it finished or skipped every
+        // call it could claim), and it reads `input` only after claiming `gen`, which it can
+        // only do after the `seq` store below (SeqCst, which orders this write before it).
+        unsafe { (*sh.input.get()).copy_from_slice(s) };
         sh.seq.store(gen, Ordering::SeqCst);
         if sh.sleeping.load(Ordering::SeqCst) {
             handle.thread().unpark();
         }
         self.gen = gen;
+        let published = Instant::now();
         let t = work();
         if sh
             .claim
@@ -244,24 +304,32 @@ impl MvmWorker {
             .is_ok()
         {
             // The worker has not started: compute here (it will skip this call).
-            return sh.mvm.apply(s, out).map(|()| t);
+            return self.local.apply(s, out).map(|()| t);
         }
-        // The worker claimed it: `s` and `out` stay borrowed until it is done with them.
+        // The worker claimed it: wait for it, within its patience.
+        let patience = Duration::from_nanos((2.0 * self.usual_ns) as u64) + PATIENCE_SLACK;
         let mut spins = 0u32;
         while sh.done.load(Ordering::Acquire) != gen {
             std::hint::spin_loop();
             spins = spins.wrapping_add(1);
+            if spins.is_multiple_of(64) && published.elapsed() > patience {
+                // Descheduled mid-call (or gone): compute here; its late result is dropped.
+                self.abandoned = Some(gen);
+                return self.local.apply(s, out).map(|()| t);
+            }
             if spins.is_multiple_of(4096) {
-                if handle.is_finished() {
-                    // Cannot happen (the worker does not panic); never return while it might
-                    // still use the buffers, and it cannot: it is gone.
-                    return Err(Error::value("mvm worker", "the worker thread died"));
-                }
                 std::thread::yield_now();
             }
         }
         match sh.status.load(Ordering::Acquire) {
-            OK => Ok(t),
+            OK => {
+                // SAFETY: `done == gen`: the worker wrote `result` for this call and holds no
+                // call now; none is published before this read.
+                out.copy_from_slice(unsafe { &*sh.result.get() });
+                let ns = sh.last_ns.load(Ordering::Relaxed) as f64;
+                self.usual_ns = 0.9 * self.usual_ns + 0.1 * ns;
+                Ok(t)
+            }
             _ => Err(Error::value("mvm worker", "the factored MVM failed")),
         }
     }
@@ -312,20 +380,17 @@ fn worker_loop(sh: &Shared) {
             // The caller took this call over (or it is long gone).
             continue;
         }
-        let (sp, op) = (
-            sh.job_s.load(Ordering::Relaxed),
-            sh.job_out.load(Ordering::Relaxed),
-        );
-        let (n, m) = (sh.mvm.n_cols(), sh.mvm.n_rows());
-        // SAFETY: the caller of call `gen` published these pointers (to `n` readable and `m`
-        // writable floats) before `seq`; our claim of `gen` means the caller has not claimed
-        // it, so it waits, with them borrowed and untouched, until `done` reaches `gen` (and
-        // call `gen + 1` cannot have been published).
-        let r = unsafe {
-            let s = std::slice::from_raw_parts(sp as *const f32, n);
-            let out = std::slice::from_raw_parts_mut(op, m);
-            sh.mvm.apply(s, out)
-        };
+        #[cfg(test)]
+        while sh.stall.load(Ordering::SeqCst) {
+            std::hint::spin_loop();
+        }
+        let t0 = Instant::now();
+        // SAFETY: our claim of `gen` means the caller published it with `input` written and
+        // writes `input` again only after `done` reaches `gen`; it reads `result` only after
+        // that too (or never, for a call it stopped waiting for).
+        let r = unsafe { sh.mvm.apply(&*sh.input.get(), &mut *sh.result.get()) };
+        sh.last_ns
+            .store(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
         sh.status
             .store(if r.is_ok() { OK } else { FAILED }, Ordering::Relaxed);
         sh.done.store(gen, Ordering::Release);
@@ -394,6 +459,69 @@ mod tests {
         assert!(w.apply(&bad, &mut got).is_err());
         w.apply(&[0.0; 200], &mut got).unwrap();
         assert!(got.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn a_stalled_worker_does_not_hold_up_the_caller() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let body = std::thread::spawn(move || {
+            let direct = small();
+            let mut w = MvmWorker::new(small(), Duration::from_millis(50)).unwrap();
+            let sh = w.shared.clone();
+            let input = |k: usize| -> Vec<f32> {
+                (0..200).map(|i| ((i * 5 + k) % 9) as f32 * 0.1).collect()
+            };
+            let (mut want, mut got) = (vec![0f32; 10], vec![0f32; 10]);
+            sh.stall.store(true, Ordering::SeqCst);
+            // The work returns only once the worker has claimed the call, which it then holds.
+            let gen = w.gen + 1;
+            let s = input(0);
+            direct.apply(&s, &mut want).unwrap();
+            let claimed = || {
+                while sh.claim.load(Ordering::SeqCst) != gen {
+                    std::hint::spin_loop();
+                }
+            };
+            w.apply_overlapped(&s, &mut got, claimed).unwrap();
+            assert_eq!(got, want);
+            assert_eq!(w.abandoned, Some(gen));
+            // While the worker holds that call, calls run on the caller and publish nothing.
+            for k in 1..6 {
+                let s = input(k);
+                direct.apply(&s, &mut want).unwrap();
+                assert_eq!(w.apply_overlapped(&s, &mut got, || k).unwrap(), k);
+                assert_eq!(got, want, "call {k}");
+            }
+            assert_eq!(w.gen, gen);
+            sh.stall.store(false, Ordering::SeqCst);
+            while sh.done.load(Ordering::SeqCst) != gen {
+                std::hint::spin_loop();
+            }
+            // Then the worker takes calls again (the work waits for its claim).
+            for k in 6..12 {
+                let s = input(k);
+                direct.apply(&s, &mut want).unwrap();
+                let next = w.gen + 1;
+                let claimed = || {
+                    while sh.claim.load(Ordering::SeqCst) != next {
+                        std::hint::spin_loop();
+                    }
+                };
+                w.apply_overlapped(&s, &mut got, claimed).unwrap();
+                assert_eq!(got, want, "call {k}");
+            }
+            assert_eq!(w.gen, gen + 6);
+            assert!(w.abandoned.is_none());
+            // The worker computed each of them (its result is what the caller returned).
+            assert_eq!(sh.done.load(Ordering::SeqCst), gen + 6);
+            tx.send(()).unwrap();
+        });
+        // A caller that waits for the stalled worker would never get here.
+        let r = rx.recv_timeout(Duration::from_secs(20));
+        if r.is_err() {
+            panic!("the caller waited for the stalled worker");
+        }
+        body.join().unwrap();
     }
 
     #[test]
