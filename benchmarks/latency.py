@@ -296,6 +296,14 @@ def make_contenders(ctx: dict[str, Any], notes: list[str]) -> list[Contender]:
     def torch_mvm(i: int) -> torch.Tensor:
         return torch.mv(r_t, torch.index_select(x_t[i].reshape(-1), 0, idx_t))
 
+    def np_mvm(i: int) -> np.ndarray:
+        return r_np @ flat_np[i][idx]
+
+    def blas_threads(t: int) -> Callable[[], None]:
+        return lambda: blas(t)
+
+    blas_note = "" if blas.ok else "BLAS threads not set (default pool)"
+
     out: list[Contender] = []
     for t in THREADS:
         # -- nlwfs ---------------------------------------------------------------------------
@@ -367,16 +375,11 @@ def make_contenders(ctx: dict[str, Any], notes: list[str]) -> list[Contender]:
                 # torch.mv (OpenBLAS vs MKL on AMD CPUs, for one).
                 def run_ort_np(i: int, sess=sess) -> np.ndarray:
                     y = sess.run(["coefficients"], {"measurements": x_np[i]})[0][0]
-                    return y + r_np @ flat_np[i][idx]
+                    return y + np_mvm(i)
 
                 out.append(
                     Contender(
-                        "ORT int8 + numpy",
-                        "cnn+mvm",
-                        t,
-                        run_ort_np,
-                        (lambda t=t: blas(t)),
-                        "" if blas.ok else "BLAS threads not set (default pool)",
+                        "ORT int8 + numpy", "cnn+mvm", t, run_ort_np, blas_threads(t), blas_note
                     )
                 )
 
@@ -386,23 +389,11 @@ def make_contenders(ctx: dict[str, Any], notes: list[str]) -> list[Contender]:
             Contender("nlwfs MVM", "mvm", t, lambda i, only=only: only.reconstruct(frames[i]))
         )
 
-        def np_mvm(i: int) -> np.ndarray:
-            return r_np @ flat_np[i][idx]
-
         def tmv(i: int) -> np.ndarray:
             with torch.inference_mode():
                 return torch_mvm(i).numpy()
 
-        out.append(
-            Contender(
-                "numpy R @ v",
-                "mvm",
-                t,
-                np_mvm,
-                (lambda t=t: blas(t)),
-                "" if blas.ok else "BLAS threads not set (default pool)",
-            )
-        )
+        out.append(Contender("numpy R @ v", "mvm", t, np_mvm, blas_threads(t), blas_note))
         out.append(Contender("torch.mv", "mvm", t, tmv, torch_threads(t)))
     return out
 

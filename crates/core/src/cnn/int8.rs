@@ -54,12 +54,11 @@ const G1: usize = 2;
 const G32: usize = 3 * CHANNELS / 4;
 /// Extra bytes after the conv1 input buffer (its 8-byte reads pass the last pixel by 2).
 const INPUT_SLACK: usize = 16;
-/// Alignment of the fc rows and of the feature vector (bytes; the int4 rows are packed in
-/// groups of 128 weights).
-const FC_ALIGN: usize = 128;
 /// Weights per packed int4 group: byte `i` of a group's 64 bytes holds weight `i` in its low
 /// nibble and weight `64 + i` in its high nibble.
 pub(super) const FC4_GROUP: usize = 128;
+/// Alignment of the fc rows and of the feature vector (bytes): whole int4 groups.
+const FC_ALIGN: usize = FC4_GROUP;
 /// Zero bytes after each 32-channel activation buffer (the AMX tile rows read 128 bytes from a
 /// 96-byte window start).
 const ACT_SLACK: usize = 64;
@@ -698,12 +697,15 @@ impl CnnInt8Forward {
                 .fold(0i32, |s, &v| s.wrapping_add(i32::from(v)))
                 .wrapping_mul(8)
         };
+        // SAFETY (for every caller below): `a .. b` lies within `acc`, and the row ranges of
+        // the blocks of one call are disjoint.
+        let rows_of =
+            |a: usize, b: usize| unsafe { std::slice::from_raw_parts_mut(acc.get().add(a), b - a) };
         let block = |r0: usize, r1: usize| {
             let (a0, a1) = (r0.min(n8), r1.min(n8));
             if a0 < a1 {
                 let w = &w[a0 * kp..a1 * kp];
-                // SAFETY: `a0 .. a1` lies within `acc`; the blocks of one call are disjoint.
-                let acc = unsafe { std::slice::from_raw_parts_mut(acc.get().add(a0), a1 - a0) };
+                let acc = rows_of(a0, a1);
                 match isa {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: `with_options` only keeps an ISA the CPU supports.
@@ -719,8 +721,7 @@ impl CnnInt8Forward {
             let (b0, b1) = (r0.max(n8), r1.max(n8));
             if b0 < b1 {
                 let w4 = &w4[(b0 - n8) * kp / 2..(b1 - n8) * kp / 2];
-                // SAFETY: as above (`b0 .. b1` within `acc`).
-                let acc = unsafe { std::slice::from_raw_parts_mut(acc.get().add(b0), b1 - b0) };
+                let acc = rows_of(b0, b1);
                 match isa {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: as above.

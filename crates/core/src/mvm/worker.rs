@@ -12,8 +12,9 @@
 //! run on the caller alone. Nothing of the caller's is ever borrowed by the worker, so a worker
 //! descheduled mid-MVM costs the caller at most its patience plus one MVM, not the length of
 //! the preemption (a block of shared work, below, that the worker holds when it is descheduled
-//! is still waited for). Either way the result has the same bits. The worker busy-waits for the next call for `spin` after each one
-//! (yielding now and then), then parks. No heap allocation, lock or thread spawn per call.
+//! is still waited for). Either way the result has the same bits. The worker busy-waits for
+//! the next call for `spin` after each one (yielding now and then), then parks. No heap
+//! allocation, lock or thread spawn per call.
 //!
 //! While it spins between calls the worker also takes blocks of other work that the caller
 //! shares through an [`MvmHelper`] (in CNN+MVM: blocks of the int8 CNN's conv3..conv5 and fc).
