@@ -141,6 +141,77 @@ pub(crate) fn sincos_avx512(
     (flip(ss, sgn_s), flip(cc, sgn_c))
 }
 
+/// [`sincos`] of 8 lanes with AVX2 + FMA, the same operations in the same order (bit-identical
+/// results).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+pub(crate) fn sincos_avx2(
+    x: std::arch::x86_64::__m256,
+) -> (std::arch::x86_64::__m256, std::arch::x86_64::__m256) {
+    use std::arch::x86_64::*;
+    const MAGIC: f32 = 12_582_912.0;
+    let k = _mm256_set1_ps;
+    let (fma, fnma, sub, mul) = (
+        _mm256_fmadd_ps,
+        _mm256_fnmadd_ps,
+        _mm256_sub_ps,
+        _mm256_mul_ps,
+    );
+    let t = fma(x, k(FRAC_2_PI), k(MAGIC));
+    let n = sub(t, k(MAGIC));
+    let q = _mm256_castps_si256(t);
+    let r = fnma(n, k(DP3), fnma(n, k(DP2), fnma(n, k(DP1), x)));
+    let z = mul(r, r);
+    let ps = fma(
+        z,
+        fma(z, k(-1.951_529_6e-4), k(8.332_161e-3)),
+        k(-1.666_665_5e-1),
+    );
+    let s = fma(mul(r, z), ps, r);
+    let pc = fma(
+        z,
+        fma(z, k(2.443_315_7e-5), k(-1.388_731_6e-3)),
+        k(4.166_664_6e-2),
+    );
+    let c = fma(mul(z, z), pc, fma(k(-0.5), z, k(1.0)));
+    let one = _mm256_set1_epi32(1);
+    let two = _mm256_set1_epi32(2);
+    let swap = _mm256_castsi256_ps(_mm256_cmpeq_epi32(_mm256_and_si256(q, one), one));
+    let ss = _mm256_blendv_ps(s, c, swap);
+    let cc = _mm256_blendv_ps(c, s, swap);
+    let sgn_s = _mm256_slli_epi32::<30>(_mm256_and_si256(q, two));
+    let sgn_c = _mm256_slli_epi32::<30>(_mm256_and_si256(_mm256_add_epi32(q, one), two));
+    let flip =
+        |v: __m256, m: __m256i| _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(v), m));
+    (flip(ss, sgn_s), flip(cc, sgn_c))
+}
+
+/// `r[c]` <- column `c` of the 8 x 8 matrix whose rows are `r` (unpack, shuffle within
+/// 128-bit lanes, then a 128-bit lane permutation).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) fn transpose8(r: &mut [std::arch::x86_64::__m256; 8]) {
+    use std::arch::x86_64::*;
+    let mut t = [_mm256_setzero_ps(); 8];
+    for i in 0..4 {
+        t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    let mut u = [_mm256_setzero_ps(); 8];
+    for i in 0..2 {
+        u[4 * i] = _mm256_shuffle_ps::<0x44>(t[4 * i], t[4 * i + 2]);
+        u[4 * i + 1] = _mm256_shuffle_ps::<0xEE>(t[4 * i], t[4 * i + 2]);
+        u[4 * i + 2] = _mm256_shuffle_ps::<0x44>(t[4 * i + 1], t[4 * i + 3]);
+        u[4 * i + 3] = _mm256_shuffle_ps::<0xEE>(t[4 * i + 1], t[4 * i + 3]);
+    }
+    for j in 0..4 {
+        r[j] = _mm256_permute2f128_ps::<0x20>(u[j], u[4 + j]);
+        r[4 + j] = _mm256_permute2f128_ps::<0x31>(u[j], u[4 + j]);
+    }
+}
+
 dispatched! {
     /// `out[i] = amp[i] * exp(i * (phase[i] + tw[i] + tw0))` for one grid row.
     pub fn cis_row(phase: &[f32], tw: &[f32], tw0: f32, amp: &[f32], out: &mut [Complex32]) {
@@ -319,12 +390,54 @@ mod tests {
                 }
             }
         }
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2_fma() {
+            use std::arch::x86_64::*;
+            for c in xs.chunks_exact(8) {
+                // SAFETY: AVX2 and FMA are available (checked above); `c` holds 8 values.
+                let (s, co) = unsafe { sincos_avx2(_mm256_loadu_ps(c.as_ptr())) };
+                let (mut sv, mut cv) = ([0f32; 8], [0f32; 8]);
+                // SAFETY: as above; 8 values each.
+                unsafe {
+                    _mm256_storeu_ps(sv.as_mut_ptr(), s);
+                    _mm256_storeu_ps(cv.as_mut_ptr(), co);
+                }
+                for l in 0..8 {
+                    let (a, b) = sincos(c[l]);
+                    assert_eq!(a.to_bits(), sv[l].to_bits(), "sin {}", c[l]);
+                    assert_eq!(b.to_bits(), cv[l].to_bits(), "cos {}", c[l]);
+                }
+            }
+        }
         // Quadrants and signs at the multiples of pi/4.
         for k in -16i32..16 {
             let x = k as f32 * std::f32::consts::FRAC_PI_4;
             let (s, c) = sincos(x);
             assert!((s as f64 - (x as f64).sin()).abs() < 1e-6, "sin {x}");
             assert!((c as f64 - (x as f64).cos()).abs() < 1e-6, "cos {x}");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn transpose8_transposes() {
+        use std::arch::x86_64::*;
+        if !has_avx2_fma() {
+            return;
+        }
+        let m: Vec<f32> = (0..64).map(|i| i as f32).collect();
+        // SAFETY: AVX2 is available (checked above); each row holds 8 values.
+        let mut r: [__m256; 8] =
+            std::array::from_fn(|i| unsafe { _mm256_loadu_ps(m[8 * i..].as_ptr()) });
+        // SAFETY: as above.
+        unsafe { transpose8(&mut r) };
+        for (c, v) in r.iter().enumerate() {
+            let mut out = [0f32; 8];
+            // SAFETY: as above.
+            unsafe { _mm256_storeu_ps(out.as_mut_ptr(), *v) };
+            for i in 0..8 {
+                assert_eq!(out[i], m[8 * i + c], "row {i} col {c}");
+            }
         }
     }
 

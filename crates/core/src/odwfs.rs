@@ -540,6 +540,12 @@ impl Odwfs {
                 unsafe { row_strips_avx512(self, st, rows, phase, ws) };
                 return;
             }
+            #[cfg(target_arch = "x86_64")]
+            if kernels::has_avx2_fma() {
+                // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+                unsafe { row_strips_avx2(self, st, rows, phase, ws) };
+                return;
+            }
             row_strips_portable(self, st, rows, phase, ws);
             return;
         }
@@ -902,6 +908,95 @@ fn row_strips_portable(
                     let d = &mut ws.cols[b * n + y0 + l];
                     d.re[k] = r.re[l];
                     d.im[k] = r.im[l];
+                }
+            }
+        }
+    }
+}
+
+/// [`row_strips_portable`] with AVX2 + FMA: the phase is read in 16 x 8 blocks and transposed
+/// in registers (two 8 x 8 transposes), `exp(i .)` by [`kernels::sincos_avx2`] on the two
+/// halves of each strip row, the bins transposed back in 8 x 8 blocks. The same operations in
+/// the same order as the portable code (bit-identical).
+///
+/// # Safety
+/// The CPU supports AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn row_strips_avx2(
+    o: &Odwfs,
+    st: &Strips,
+    rows: &RowStrips,
+    phase: &[f32],
+    ws: &mut OdwfsWorkspace,
+) {
+    use std::arch::x86_64::*;
+    const _: () = assert!(LANES == 16);
+    let (n, p) = (o.n, o.p);
+    assert!(phase.len() == n * n && ws.cols.len() >= st.nb * n && ws.strip_p.len() == p);
+    for ys in 0..n / LANES {
+        let y0 = ys * LANES;
+        let strip = &mut ws.strip_p;
+        let (lo, hi) = rows.span[ys];
+        strip[..lo].fill(Row::default());
+        strip[hi..p / 2].fill(Row::default());
+        // SAFETY: `tw_y[ys]` holds 16 values.
+        let twy = unsafe {
+            [
+                _mm256_loadu_ps(rows.tw_y[ys].as_ptr()),
+                _mm256_loadu_ps(rows.tw_y[ys].as_ptr().add(8)),
+            ]
+        };
+        for x0 in (lo..hi).step_by(8) {
+            // Rows y0 .. y0 + 8 and y0 + 8 .. y0 + 16 of columns x0 .. x0 + 8.
+            // SAFETY: rows y0 .. y0 + 16 < n, columns x0 .. x0 + 8 <= n of `phase`
+            // (length n * n, checked above; the spans are multiples of 16).
+            let mut v: [[__m256; 8]; 2] = std::array::from_fn(|h| {
+                std::array::from_fn(|l| unsafe {
+                    _mm256_loadu_ps(phase.as_ptr().add((y0 + 8 * h + l) * n + x0))
+                })
+            });
+            kernels::transpose8(&mut v[0]);
+            kernels::transpose8(&mut v[1]);
+            for k in 0..8 {
+                let x = x0 + k;
+                let twx = _mm256_set1_ps(o.tw[x]);
+                let dst = (&mut strip[x]) as *mut Row as *mut f32;
+                for h in 0..2 {
+                    // SAFETY: `amp_t[ys * n + x]` holds 16 values; `strip[x]` is a 64-byte
+                    // aligned Row of 32 floats.
+                    unsafe {
+                        let a = _mm256_loadu_ps(rows.amp_t[ys * n + x].as_ptr().add(8 * h));
+                        let on = _mm256_cmp_ps::<_CMP_NEQ_OQ>(a, _mm256_setzero_ps());
+                        let ph = _mm256_and_ps(on, v[h][k]);
+                        let arg = _mm256_add_ps(_mm256_add_ps(ph, twx), twy[h]);
+                        let (sn, cs) = kernels::sincos_avx2(arg);
+                        _mm256_store_ps(dst.add(8 * h), _mm256_mul_ps(a, cs));
+                        _mm256_store_ps(dst.add(LANES + 8 * h), _mm256_mul_ps(a, sn));
+                    }
+                }
+            }
+        }
+        st.col_p.transform(None, strip, st.prune_rows);
+        for b in 0..st.nb {
+            for part in [0, LANES] {
+                for kh in 0..2 {
+                    for lh in 0..2 {
+                        // SAFETY: rows `slot(b * 16 + k) < p` of the strip, Rows of 32
+                        // aligned floats.
+                        let mut t: [__m256; 8] = std::array::from_fn(|i| unsafe {
+                            let r = &strip[st.col_p.slot(b * LANES + 8 * kh + i)] as *const Row
+                                as *const f32;
+                            _mm256_load_ps(r.add(part + 8 * lh))
+                        });
+                        kernels::transpose8(&mut t);
+                        for (j, tj) in t.iter().enumerate() {
+                            let d = (&mut ws.cols[b * n + y0 + 8 * lh + j]) as *mut Row
+                                as *mut f32;
+                            // SAFETY: an aligned Row of 32 floats.
+                            unsafe { _mm256_store_ps(d.add(part + 8 * kh), *tj) };
+                        }
+                    }
                 }
             }
         }
@@ -1475,17 +1570,27 @@ mod tests {
             .cols
             .iter()
             .all(|r| r.re.iter().chain(&r.im).all(|v| v.is_finite())));
-        #[cfg(target_arch = "x86_64")]
-        if kernels::has_avx512() {
-            let mut b = wfs.workspace();
-            // SAFETY: AVX-512F, AVX2 and FMA are available (checked just above).
-            unsafe { row_strips_avx512(&wfs, st, rows, &phase, &mut b) };
+        let same = |b: &OdwfsWorkspace| {
             for (x, y) in a.cols.iter().zip(&b.cols) {
                 for l in 0..LANES {
                     assert_eq!(x.re[l].to_bits(), y.re[l].to_bits());
                     assert_eq!(x.im[l].to_bits(), y.im[l].to_bits());
                 }
             }
+        };
+        #[cfg(target_arch = "x86_64")]
+        if kernels::has_avx2_fma() {
+            let mut b = wfs.workspace();
+            // SAFETY: AVX2 and FMA are available (checked just above).
+            unsafe { row_strips_avx2(&wfs, st, rows, &phase, &mut b) };
+            same(&b);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if kernels::has_avx512() {
+            let mut b = wfs.workspace();
+            // SAFETY: AVX-512F, AVX2 and FMA are available (checked just above).
+            unsafe { row_strips_avx512(&wfs, st, rows, &phase, &mut b) };
+            same(&b);
         }
     }
 

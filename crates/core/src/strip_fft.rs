@@ -276,25 +276,28 @@ mod avx {
     use super::{Row, LANES};
     use std::arch::x86_64::*;
 
-    const H: usize = LANES / 8;
+    /// Half rows per row: the kernel works on one half row (8 lanes) at a time, so that the
+    /// four rows of a butterfly fit the 16 ymm registers with their temporaries.
+    const HALVES: usize = LANES / 8;
 
-    /// A row as vectors.
+    /// Half `h` of a row as vectors.
     #[derive(Clone, Copy)]
     struct V {
-        re: [__m256; H],
-        im: [__m256; H],
+        re: __m256,
+        im: __m256,
     }
 
     /// # Safety
-    /// `p` points to a valid `Row` (64-byte aligned); AVX is enabled in the caller.
+    /// `p` points to a valid `Row` (64-byte aligned), `h < HALVES`; AVX is enabled in the
+    /// caller.
     #[inline(always)]
-    unsafe fn load(p: *const Row) -> V {
+    unsafe fn load(p: *const Row, h: usize) -> V {
         let f = p as *const f32;
         // SAFETY: see the function's contract.
         unsafe {
             V {
-                re: std::array::from_fn(|h| _mm256_load_ps(f.add(8 * h))),
-                im: std::array::from_fn(|h| _mm256_load_ps(f.add(LANES + 8 * h))),
+                re: _mm256_load_ps(f.add(8 * h)),
+                im: _mm256_load_ps(f.add(LANES + 8 * h)),
             }
         }
     }
@@ -302,23 +305,12 @@ mod avx {
     /// # Safety
     /// As for `load`.
     #[inline(always)]
-    unsafe fn store(p: *mut Row, v: V) {
+    unsafe fn store(p: *mut Row, h: usize, v: V) {
         let f = p as *mut f32;
         // SAFETY: see the function's contract.
         unsafe {
-            for h in 0..H {
-                _mm256_store_ps(f.add(8 * h), v.re[h]);
-                _mm256_store_ps(f.add(LANES + 8 * h), v.im[h]);
-            }
-        }
-    }
-
-    /// Lane-wise `f` on the real and on the imaginary parts.
-    #[inline(always)]
-    fn zip(a: V, b: V, f: impl Fn(__m256, __m256) -> __m256) -> V {
-        V {
-            re: std::array::from_fn(|h| f(a.re[h], b.re[h])),
-            im: std::array::from_fn(|h| f(a.im[h], b.im[h])),
+            _mm256_store_ps(f.add(8 * h), v.re);
+            _mm256_store_ps(f.add(LANES + 8 * h), v.im);
         }
     }
 
@@ -327,7 +319,12 @@ mod avx {
     #[inline(always)]
     unsafe fn add(a: V, b: V) -> V {
         // SAFETY: see the function's contract.
-        zip(a, b, |x, y| unsafe { _mm256_add_ps(x, y) })
+        unsafe {
+            V {
+                re: _mm256_add_ps(a.re, b.re),
+                im: _mm256_add_ps(a.im, b.im),
+            }
+        }
     }
 
     /// # Safety
@@ -335,7 +332,12 @@ mod avx {
     #[inline(always)]
     unsafe fn sub(a: V, b: V) -> V {
         // SAFETY: see the function's contract.
-        zip(a, b, |x, y| unsafe { _mm256_sub_ps(x, y) })
+        unsafe {
+            V {
+                re: _mm256_sub_ps(a.re, b.re),
+                im: _mm256_sub_ps(a.im, b.im),
+            }
+        }
     }
 
     /// `x * (wr + i wi) = (xr wr - xi wi, xr wi + xi wr)`, as the portable `cmul`.
@@ -347,12 +349,8 @@ mod avx {
         // SAFETY: see the function's contract.
         unsafe {
             V {
-                re: std::array::from_fn(|h| {
-                    _mm256_fmsub_ps(x.re[h], wr, _mm256_mul_ps(x.im[h], wi))
-                }),
-                im: std::array::from_fn(|h| {
-                    _mm256_fmadd_ps(x.re[h], wi, _mm256_mul_ps(x.im[h], wr))
-                }),
+                re: _mm256_fmsub_ps(x.re, wr, _mm256_mul_ps(x.im, wi)),
+                im: _mm256_fmadd_ps(x.re, wi, _mm256_mul_ps(x.im, wr)),
             }
         }
     }
@@ -369,13 +367,13 @@ mod avx {
             let sign = _mm256_set1_ps(-0.0);
             if INV {
                 V {
-                    re: std::array::from_fn(|h| _mm256_xor_ps(d.im[h], sign)),
+                    re: _mm256_xor_ps(d.im, sign),
                     im: d.re,
                 }
             } else {
                 V {
                     re: d.im,
-                    im: std::array::from_fn(|h| _mm256_xor_ps(d.re[h], sign)),
+                    im: _mm256_xor_ps(d.re, sign),
                 }
             }
         }
@@ -388,8 +386,8 @@ mod avx {
         // SAFETY: see the function's contract.
         unsafe {
             V {
-                re: [_mm256_setzero_ps(); H],
-                im: [_mm256_setzero_ps(); H],
+                re: _mm256_setzero_ps(),
+                im: _mm256_setzero_ps(),
             }
         }
     }
@@ -421,10 +419,13 @@ mod avx512 {
         im: __m512,
     }
 
+    /// A row is one vector of real parts and one of imaginary parts.
+    const HALVES: usize = 1;
+
     /// # Safety
     /// `p` points to a valid `Row` (64-byte aligned); AVX-512F is enabled in the caller.
     #[inline(always)]
-    unsafe fn load(p: *const Row) -> V {
+    unsafe fn load(p: *const Row, _h: usize) -> V {
         let f = p as *const f32;
         // SAFETY: see the function's contract.
         unsafe {
@@ -438,7 +439,7 @@ mod avx512 {
     /// # Safety
     /// As for `load`.
     #[inline(always)]
-    unsafe fn store(p: *mut Row, v: V) {
+    unsafe fn store(p: *mut Row, _h: usize, v: V) {
         let f = p as *mut f32;
         // SAFETY: see the function's contract.
         unsafe {
@@ -581,31 +582,38 @@ macro_rules! strip_kernel {
         ) {
             let q = s / 4;
             for (j, w) in tws.iter().enumerate().take(q) {
-                // SAFETY: rows j + k q < s of the block; each row is read before it is
-                // written; the ISA is enabled (contract).
-                unsafe {
-                    let x0 = load(src.add(j));
-                    let x1 = load(src.add(j + q));
-                    let (x2, x3) = if ZERO {
-                        (zero(), zero())
-                    } else {
-                        (load(src.add(j + 2 * q)), load(src.add(j + 3 * q)))
-                    };
-                    let a = add(x0, x2);
-                    let c = sub(x0, x2);
-                    let b = add(x1, x3);
-                    let d = sub(x1, x3);
-                    let e = rot::<INV>(d);
-                    store(dst.add(j), add(a, b));
-                    store(dst.add(j + q), cmul(sub(a, b), splat(&w[2]), splat(&w[3])));
-                    store(
-                        dst.add(j + 2 * q),
-                        cmul(add(c, e), splat(&w[0]), splat(&w[1])),
-                    );
-                    store(
-                        dst.add(j + 3 * q),
-                        cmul(sub(c, e), splat(&w[4]), splat(&w[5])),
-                    );
+                // SAFETY: the ISA is enabled (contract).
+                let (w0, w1, w2, w3, w4, w5) = unsafe {
+                    (
+                        splat(&w[0]),
+                        splat(&w[1]),
+                        splat(&w[2]),
+                        splat(&w[3]),
+                        splat(&w[4]),
+                        splat(&w[5]),
+                    )
+                };
+                for h in 0..HALVES {
+                    // SAFETY: rows j + k q < s of the block, half `h`; each row is read
+                    // before it is written; the ISA is enabled (contract).
+                    unsafe {
+                        let x0 = load(src.add(j), h);
+                        let x1 = load(src.add(j + q), h);
+                        let (x2, x3) = if ZERO {
+                            (zero(), zero())
+                        } else {
+                            (load(src.add(j + 2 * q), h), load(src.add(j + 3 * q), h))
+                        };
+                        let a = add(x0, x2);
+                        let c = sub(x0, x2);
+                        let b = add(x1, x3);
+                        let d = sub(x1, x3);
+                        let e = rot::<INV>(d);
+                        store(dst.add(j), h, add(a, b));
+                        store(dst.add(j + q), h, cmul(sub(a, b), w2, w3));
+                        store(dst.add(j + 2 * q), h, cmul(add(c, e), w0, w1));
+                        store(dst.add(j + 3 * q), h, cmul(sub(c, e), w4, w5));
+                    }
                 }
             }
         }
@@ -645,10 +653,12 @@ macro_rules! strip_kernel {
                     let p = pair.as_mut_ptr();
                     // SAFETY: rows 0 and 1 of the pair; the ISA is enabled (contract).
                     unsafe {
-                        let (x0, x1) = (load(p), load(p.add(1)));
-                        store(p, add(x0, x1));
-                        if !half_out {
-                            store(p.add(1), sub(x0, x1));
+                        for h in 0..HALVES {
+                            let (x0, x1) = (load(p, h), load(p.add(1), h));
+                            store(p, h, add(x0, x1));
+                            if !half_out {
+                                store(p.add(1), h, sub(x0, x1));
+                            }
                         }
                     }
                 }
@@ -679,7 +689,9 @@ macro_rules! strip_kernel {
                 // SAFETY: rows 0 and 1; the ISA is enabled here.
                 unsafe {
                     if upper_zero {
-                        store(p.add(1), load(p));
+                        for h in 0..HALVES {
+                            store(p.add(1), h, load(p, h));
+                        }
                     } else {
                         rest(data, 2, tw, inverse, half_out);
                     }
