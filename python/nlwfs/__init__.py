@@ -7,6 +7,7 @@ reconstructors) with a numpy-in, numpy-out Python front. Reproduces Landman & Ha
 from . import _native
 from .closed_loop import LoopResult, closed_loop
 from .config import PRESETS, Config
+from .cpu import cpu_features
 from .mvm import Mvm
 from .reconstructor import Reconstructor
 from .simulator import Simulator
@@ -22,4 +23,5 @@ __all__ = [
     "Simulator",
     "__version__",
     "closed_loop",
+    "cpu_features",
 ]

@@ -8,8 +8,8 @@
 mod imp {
     use criterion::Criterion;
     use nlwfs_core::cnn::{
-        random_int8_test_input, random_model_bytes_calibrated, CnnForward, CnnInt8Forward, CnnIsa,
-        CnnMode, CnnModel, FcWeights, Int8Isa, Int8Options,
+        random_int8_test_input, random_model_bytes_calibrated, CnnForward, CnnInt8Forward, CnnMode,
+        CnnModel, FcWeights, Int8Options, Tier,
     };
     use std::hint::black_box;
     use std::time::{Duration, Instant};
@@ -42,9 +42,10 @@ mod imp {
                 .measurement_time(Duration::from_secs(2))
                 .sample_size(30);
 
-            let mut fp32 = vec![CnnIsa::detect()];
-            if CnnIsa::detect() != CnnIsa::Avx2 && CnnIsa::Avx2.available() {
-                fp32.push(CnnIsa::Avx2);
+            let best = nlwfs_core::cpu::pick(nlwfs_core::cpu::FLOAT_TIERS, Tier::detect());
+            let mut fp32 = vec![best];
+            if best != Tier::Avx2 && Tier::Avx2.available() {
+                fp32.push(Tier::Avx2);
             }
             for isa in fp32 {
                 let mut f = CnnForward::with_isa(&model, isa);
@@ -54,7 +55,7 @@ mod imp {
                 summary.push((format!("{label} {name}"), percentiles(&mut run)));
             }
             let mut variants = Vec::new();
-            for isa in [Int8Isa::Amx, Int8Isa::Avx512Vnni, Int8Isa::Avx2] {
+            for isa in [Tier::Amx, Tier::Avx512Vnni, Tier::Avx2] {
                 if isa.available() {
                     for fc in FcWeights::ALL {
                         variants.push((isa, fc));
@@ -63,7 +64,7 @@ mod imp {
             }
             // Portable only at quick size (slow).
             if n == 32 {
-                variants.push((Int8Isa::Portable, FcWeights::default()));
+                variants.push((Tier::Portable, FcWeights::default()));
             }
             for (isa, fc) in variants {
                 let opts = Int8Options {

@@ -18,7 +18,7 @@ mod imp {
     use criterion::{Criterion, Throughput};
     use nlwfs_core::mvm::{
         simulator_interaction_matrix, y_column_major_order, BlockClaims, FactoredOptions, FastMvm,
-        FastMvmOptions, Isa, Mvm, Precision,
+        FastMvmOptions, Mvm, Precision, Tier,
     };
     use nlwfs_core::{SimConfig, Simulator};
     use rand::{RngExt, SeedableRng};
@@ -92,7 +92,7 @@ mod imp {
             summary.push((name.to_string(), percentiles(&mut run)));
         }
 
-        let best = Isa::detect();
+        let best = Tier::detect();
         let mut variants = vec![];
         for p in [Precision::F32, Precision::I16, Precision::I8] {
             for threads in [1, 2] {
@@ -101,9 +101,9 @@ mod imp {
                 variants.push((p, threads, best, false));
             }
         }
-        if best != Isa::Avx2 && Isa::Avx2.available() {
+        if best != Tier::Avx2 && Tier::Avx2.available() {
             for p in [Precision::F32, Precision::I16, Precision::I8] {
-                variants.push((p, 1, Isa::Avx2, true));
+                variants.push((p, 1, Tier::Avx2, true));
             }
         }
         for (p, threads, isa, alternate) in variants {
@@ -210,16 +210,11 @@ mod imp {
 
     impl ReadIsa {
         fn detect() -> Self {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if is_x86_feature_detected!("avx512f") {
-                    return ReadIsa::Avx512;
-                }
-                if is_x86_feature_detected!("avx2") {
-                    return ReadIsa::Avx2;
-                }
+            match nlwfs_core::cpu::tier() {
+                t if t >= Tier::Avx512 => ReadIsa::Avx512,
+                Tier::Avx2 => ReadIsa::Avx2,
+                _ => ReadIsa::Portable,
             }
-            ReadIsa::Portable
         }
     }
 

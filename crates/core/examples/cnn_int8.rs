@@ -2,15 +2,15 @@
 //! `cargo run --release --example cnn_int8 -- [amx|vnni] [seconds]`.
 use nlwfs_core::cnn::{
     random_int8_test_input, random_model_bytes_calibrated, CnnInt8Forward, CnnMode, CnnModel,
-    FcWeights, Int8Isa, Int8Options,
+    FcWeights, Int8Options, Tier,
 };
 use std::time::Instant;
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let isa = match args.get(1).map(String::as_str) {
-        Some("vnni") => Int8Isa::Avx512Vnni,
-        _ => Int8Isa::Amx,
+        Some("vnni") => Tier::Avx512Vnni,
+        _ => Tier::Amx,
     };
     let secs: f64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(3.0);
     let (n, m) = (64, 848);

@@ -502,12 +502,12 @@ impl Layer {
     ) {
         #[cfg(target_arch = "x86_64")]
         {
-            if crate::kernels::has_avx512() {
+            if crate::cpu::avx512() {
                 // SAFETY: the CPU supports AVX-512F, AVX2 and FMA, checked just above.
                 unsafe { self.render_avx512(t_s, x_first, y_first, nx, ny, out, add) };
                 return;
             }
-            if crate::kernels::has_avx2_fma() {
+            if crate::cpu::avx2() {
                 // SAFETY: the CPU supports AVX2 and FMA, checked just above.
                 unsafe { self.render_avx2_fma(t_s, x_first, y_first, nx, ny, out, add) };
                 return;
@@ -756,6 +756,7 @@ impl Atmosphere {
     /// finite and > 0; `wind_ms` not finite and >= 0; `wind_direction_deg` not finite;
     /// `pupil_pixels` outside `2..=1024`.
     pub fn new(cfg: &SimConfig, seed: u64) -> Result<Self> {
+        crate::cpu::selection()?;
         Self::with_layers(cfg, &[LayerSpec::from_config(cfg)], seed)
     }
 
@@ -1399,7 +1400,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn atmosphere_avx512_kernel_is_bit_identical_to_avx2() {
-        if !crate::kernels::has_avx512() {
+        if !crate::cpu::avx512() {
             return;
         }
         let atm = Atmosphere::new(&windy(64, 9.0, 37.0), 22).unwrap();

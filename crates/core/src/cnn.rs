@@ -10,11 +10,11 @@
 //! [`CnnForward::forward`] performs no heap allocation. Activations are kept channels-last with
 //! a one-pixel zero border (`[h + 2][w + 2][c]`); the 3x3 convolutions are direct (no im2col)
 //! and vectorised over the 32 output channels, with weights repacked to `[ky][kx][cin][cout]`.
-//! Three kernel sets, picked at run time ([`CnnIsa::detect`]): portable (auto-vectorised, no
+//! Three kernel sets, picked at run time ([`Tier::detect`]): portable (auto-vectorised, no
 //! FMA), AVX2+FMA and AVX-512 intrinsics (`cnn/x86.rs`: blocks of 2 resp. 8 output pixels
 //! with their 32-channel accumulators in registers). They agree within float rounding.
 //! [`CnnInt8Forward`] (`cnn/int8.rs`) is the int8 path (u8/s8 products, int32 sums), with
-//! bit-identical portable, AVX2, AVX-512 VNNI and AMX kernels ([`Int8Isa`]).
+//! bit-identical portable, AVX2, AVX-512 VNNI and AMX kernels ([`Tier`]).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -22,6 +22,8 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde_json::Value;
 
+use crate::cpu;
+pub use crate::cpu::Tier;
 use crate::error::{Error, Result};
 
 /// Value of the `format` metadata key.
@@ -388,53 +390,11 @@ fn check_architecture(arch: &Value, n: usize, num_modes: usize) -> std::result::
     Ok(())
 }
 
-/// Instruction set of the kernels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum CnnIsa {
-    /// Portable code (auto-vectorised for the build target, no FMA).
-    Portable,
-    /// AVX2 + FMA.
-    Avx2,
-    /// AVX-512F (+ FMA).
-    Avx512,
-}
-
-impl CnnIsa {
-    /// The fastest instruction set this CPU supports.
-    pub fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
-                return CnnIsa::Avx512;
-            }
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                return CnnIsa::Avx2;
-            }
-        }
-        CnnIsa::Portable
-    }
-
-    /// Whether this CPU can run the kernels.
-    pub fn available(self) -> bool {
-        match self {
-            CnnIsa::Portable => true,
-            #[cfg(target_arch = "x86_64")]
-            CnnIsa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
-            #[cfg(target_arch = "x86_64")]
-            CnnIsa::Avx512 => {
-                is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma")
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => false,
-        }
-    }
-}
-
 /// Inference state: the model plus every buffer; [`CnnForward::forward`] does not allocate.
 #[derive(Debug, Clone)]
 pub struct CnnForward {
     model: CnnModel,
-    isa: CnnIsa,
+    isa: Tier,
     /// Input, `[n + 2][n + 2][2]` with a zero border.
     x0: Vec<f32>,
     /// Full-size activations, `[n + 2][n + 2][32]`, zero border.
@@ -450,19 +410,17 @@ pub struct CnnForward {
 impl CnnForward {
     /// Allocates every buffer, with the fastest kernels of this CPU.
     pub fn new(model: &CnnModel) -> Self {
-        Self::with_isa(model, CnnIsa::detect())
+        Self::with_isa(model, Tier::detect())
     }
 
-    /// As [`CnnForward::new`] with the given kernels (falls back to portable code when the CPU
-    /// lacks `isa`).
-    pub fn with_isa(model: &CnnModel, isa: CnnIsa) -> Self {
+    /// As [`CnnForward::new`] with the given kernels: the highest fp32 variant at or below both
+    /// `isa` and the selected tier ([`crate::cpu::tier`]).
+    pub fn with_isa(model: &CnnModel, isa: Tier) -> Self {
         let n = model.n;
         let h = feature_size(n);
-        let isa = if isa.available() {
-            isa
-        } else {
-            CnnIsa::Portable
-        };
+        // The highest variant of these kernels at or below both the request and the selected
+        // tier (`crate::cpu::tier`).
+        let isa = cpu::pick(cpu::FLOAT_TIERS, isa.min(cpu::tier()));
         CnnForward {
             model: model.clone(),
             isa,
@@ -476,7 +434,7 @@ impl CnnForward {
     }
 
     /// The kernels in use.
-    pub fn isa(&self) -> CnnIsa {
+    pub fn isa(&self) -> Tier {
         self.isa
     }
 
@@ -512,10 +470,10 @@ impl CnnForward {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `with_isa` only keeps an ISA the CPU supports.
-            CnnIsa::Avx512 => unsafe { self.layers_avx512(out) },
+            Tier::Avx512 => unsafe { self.layers_avx512(out) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            CnnIsa::Avx2 => unsafe { self.layers_avx2(out) },
+            Tier::Avx2 => unsafe { self.layers_avx2(out) },
             _ => self.layers_portable(out),
         }
         Ok(())
@@ -910,7 +868,7 @@ mod int8_amx;
 mod int8_x86;
 pub use int8::{
     calibration_clips, calibration_json, random_int8_test_input, random_model_bytes_calibrated,
-    reference_activations, BlockRunner, CnnInt8Forward, FcWeights, Int8Clip, Int8Isa, Int8Options,
+    reference_activations, BlockRunner, CnnInt8Forward, FcWeights, Int8Clip, Int8Options,
     CALIBRATION_POINTS, FC_BLOCK_ROWS,
 };
 

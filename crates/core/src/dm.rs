@@ -30,6 +30,7 @@
 //!   (single-actuator pokes), where it only touches the nonzero patches.
 
 use crate::config::SimConfig;
+use crate::cpu::{self, Tier};
 use crate::error::{Error, Result};
 use crate::grid::Grid;
 use crate::kernels;
@@ -208,7 +209,7 @@ impl DeformableMirror {
     fn path_for(&self, coeffs: &[f32]) -> Path {
         match self.regular {
             Some(_) if coeffs.iter().filter(|&&c| c != 0.0).count() * 4 >= coeffs.len() => {
-                Path::Regular(Isa::best())
+                Path::Regular(best_isa())
             }
             _ => Path::General,
         }
@@ -220,7 +221,7 @@ impl DeformableMirror {
         let n = self.grid.n;
         match (path, &self.regular) {
             (Path::Regular(isa), Some(reg)) => {
-                regular_phase(isa, isa.vectors(), n, reg, coeffs, out, accumulate)
+                regular_phase(isa, vectors(isa), n, reg, coeffs, out, accumulate)
             }
             _ => {
                 if !accumulate {
@@ -236,7 +237,7 @@ impl DeformableMirror {
         let n = self.grid.n;
         match (path, &self.regular) {
             (Path::Regular(isa), Some(reg)) if reg.adj_strip > 0 => {
-                regular_adjoint(isa, isa.vectors(), n, reg, phase, weight, out)
+                regular_adjoint(isa, vectors(isa), n, reg, phase, weight, out)
             }
             _ => project_patches(n, &self.kernels, &self.placements, phase, weight, out),
         }
@@ -252,7 +253,7 @@ impl DeformableMirror {
             return Err(Error::shape("coeffs", self.num_actuators(), out.len()));
         }
         let path = match self.regular {
-            Some(_) => Path::Regular(Isa::best()),
+            Some(_) => Path::Regular(best_isa()),
             None => Path::General,
         };
         self.apply_adjoint(path, phase, weight, out);
@@ -403,78 +404,36 @@ enum Path {
     Regular(Isa),
 }
 
-/// Instruction sets the regular-path kernels are compiled for. All variants run the same
-/// operations in the same order, so they give bit-identical results. A tap is a fused
-/// multiply-add (`mul_add`): one instruction with FMA (0.87x the AVX-512 phase time of separate
-/// ones, `dm_timing_paper`, 2-core Sapphire Rapids VM, 2026-12-14), a libm call in the portable
-/// variant on x86-64 CPUs without FMA (about 30x slower there; those CPUs predate 2013).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Isa {
-    Portable,
-    Avx2,
-    Avx512,
+/// Instruction sets the regular-path kernels are compiled for ([`crate::cpu::FLOAT_TIERS`]).
+/// All variants run the same operations in the same order, so they give bit-identical results.
+/// A tap is a fused multiply-add (`mul_add`): one instruction with FMA (0.87x the AVX-512 phase
+/// time of separate ones, `dm_timing_paper`, 2-core Sapphire Rapids VM, 2026-12-14), a libm call
+/// in the portable variant on x86-64 (the forced `NLWFS_ISA=portable` tier, and CPUs without
+/// FMA, which predate 2013).
+type Isa = Tier;
+
+/// The widest variant the selected tier runs.
+fn best_isa() -> Isa {
+    cpu::pick(cpu::FLOAT_TIERS, cpu::tier())
 }
 
-impl Isa {
-    /// The widest variant this CPU runs.
-    fn best() -> Isa {
-        if has_avx512() {
-            Isa::Avx512
-        } else if has_avx2() {
-            Isa::Avx2
-        } else {
-            Isa::Portable
-        }
-    }
-
-    /// `LANES`-wide vectors per register block: what fits the register file next to the tap
-    /// vector and temporaries (8 zmm; 8 ymm = 4 x 16 floats; 8 xmm = 2 x 16 floats).
-    fn vectors(self) -> usize {
-        match self {
-            Isa::Avx512 => 8,
-            Isa::Avx2 => 4,
-            Isa::Portable => 2,
-        }
-    }
-
-    /// Every variant this CPU runs.
-    #[cfg(test)]
-    fn available() -> Vec<Isa> {
-        let mut v = vec![Isa::Portable];
-        if has_avx2() {
-            v.push(Isa::Avx2);
-        }
-        if has_avx512() {
-            v.push(Isa::Avx512);
-        }
-        v
+/// `LANES`-wide vectors per register block: what fits the register file next to the tap vector
+/// and temporaries (8 zmm; 8 ymm = 4 x 16 floats; 8 xmm = 2 x 16 floats).
+fn vectors(isa: Isa) -> usize {
+    match isa {
+        Tier::Portable => 2,
+        Tier::Avx2 => 4,
+        _ => 8,
     }
 }
 
-/// Whether this CPU runs the AVX2 + FMA variants.
-#[inline]
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        kernels::has_avx2_fma()
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Whether this CPU runs the AVX-512F variants.
-#[inline]
-fn has_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        kernels::has_avx512()
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+/// Every variant this CPU runs at the selected tier.
+#[cfg(test)]
+fn available_isas() -> Vec<Isa> {
+    Tier::all_available()
+        .into_iter()
+        .filter(|t| cpu::FLOAT_TIERS.contains(t))
+        .collect()
 }
 
 /// Like [`kernels::dispatched!`], with an AVX-512F variant as well and the variant chosen by an
@@ -491,11 +450,11 @@ macro_rules! multiversioned {
                 unsafe fn avx512($($arg: $ty),*) { imp($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) { imp($($arg),*) }
-                if isa == Isa::Avx512 && has_avx512() {
+                if isa >= Tier::Avx512 && cpu::avx512() {
                     // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (checked just above).
                     return unsafe { avx512($($arg),*) };
                 }
-                if isa != Isa::Portable && has_avx2() {
+                if isa >= Tier::Avx2 && cpu::avx2() {
                     // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                     return unsafe { avx2($($arg),*) };
                 }
@@ -1198,7 +1157,7 @@ mod tests {
             let mut reference = vec![0f32; n * n];
             dm.apply(Path::General, &c, &mut reference, false);
             let mut first: Option<Vec<f32>> = None;
-            for isa in Isa::available() {
+            for isa in available_isas() {
                 // Stale values in `out` must be overwritten.
                 let mut out = noise(n * n, 99);
                 dm.apply(Path::Regular(isa), &c, &mut out, false);
@@ -1237,7 +1196,7 @@ mod tests {
             let mut reference = vec![0f32; dm.num_actuators()];
             dm.apply_adjoint(Path::General, &ph, &w, &mut reference);
             let mut first: Option<Vec<f32>> = None;
-            for isa in Isa::available() {
+            for isa in available_isas() {
                 let mut out = vec![f32::NAN; dm.num_actuators()];
                 dm.apply_adjoint(Path::Regular(isa), &ph, &w, &mut out);
                 let (rel, max) = diff(&out, &reference);
@@ -1295,7 +1254,7 @@ mod tests {
         c[5] = 1.0;
         assert_eq!(dm.path_for(&c), Path::General);
         c.iter_mut().for_each(|v| *v = 0.5);
-        assert_eq!(dm.path_for(&c), Path::Regular(Isa::best()));
+        assert_eq!(dm.path_for(&c), Path::Regular(best_isa()));
     }
 
     /// Timings at paper size (`cargo test -p nlwfs-core --release dm_timing -- --ignored
@@ -1325,7 +1284,7 @@ mod tests {
             (t[t.len() / 2], t[0])
         };
         let mut paths = vec![Path::General];
-        paths.extend(Isa::available().into_iter().map(Path::Regular));
+        paths.extend(available_isas().into_iter().map(Path::Regular));
         // Optional filter, e.g. `DM_TIMING=Avx512` (matched against the printed path names).
         let only = std::env::var("DM_TIMING").unwrap_or_default();
         for path in paths

@@ -1,29 +1,16 @@
 //! Small hot kernels with runtime CPU-feature dispatch.
 //!
 //! Each kernel has one portable implementation written so that LLVM vectorises it; on x86-64 the
-//! same code is also compiled with AVX2 + FMA enabled and chosen at run time when the CPU has
-//! them. Both variants compute the same operations in the same order, so they give bit-identical
+//! same code is also compiled with AVX2 + FMA and with AVX-512 enabled, and the variant of the
+//! tier [`crate::cpu::tier`] selects runs. Both variants compute the same operations in the same order, so they give bit-identical
 //! results. [`sincos`] uses `mul_add`: one fused multiply-add instruction where FMA is enabled, a
 //! libm call (exact, but slow) in the baseline variant, which only CPUs without FMA run.
 
 use rustfft::num_complex::Complex32;
 
-/// Whether this CPU runs the AVX2 + FMA variants.
-#[cfg(target_arch = "x86_64")]
-#[inline]
-pub fn has_avx2_fma() -> bool {
-    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-}
-
-/// Whether this CPU runs the AVX-512 variants (AVX-512F with AVX2 and FMA).
-#[cfg(target_arch = "x86_64")]
-#[inline]
-pub fn has_avx512() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f") && has_avx2_fma()
-}
-
 /// Define a kernel once, with a portable version and AVX2 and AVX-512 versions dispatched at
-/// run time (the same code compiled three times, so the results are bit-identical).
+/// run time by [`crate::cpu::tier`] (the same code compiled three times, so the results are
+/// bit-identical).
 macro_rules! dispatched {
     ($(#[$m:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) $body:block) => {
         $(#[$m])*
@@ -36,11 +23,11 @@ macro_rules! dispatched {
                 unsafe fn avx512($($arg: $ty),*) { imp($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) { imp($($arg),*) }
-                if $crate::kernels::has_avx512() {
+                if $crate::cpu::avx512() {
                     // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (checked just above).
                     return unsafe { avx512($($arg),*) };
                 }
-                if $crate::kernels::has_avx2_fma() {
+                if $crate::cpu::avx2() {
                     // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                     return unsafe { avx2($($arg),*) };
                 }
@@ -372,7 +359,7 @@ mod tests {
         ]);
         xs.resize(xs.len().next_multiple_of(16), 0.25);
         #[cfg(target_arch = "x86_64")]
-        if has_avx512() {
+        if crate::cpu::avx512() {
             use std::arch::x86_64::*;
             for c in xs.chunks_exact(16) {
                 // SAFETY: AVX-512F is available (checked above); `c` holds 16 values.
@@ -391,7 +378,7 @@ mod tests {
             }
         }
         #[cfg(target_arch = "x86_64")]
-        if has_avx2_fma() {
+        if crate::cpu::avx2() {
             use std::arch::x86_64::*;
             for c in xs.chunks_exact(8) {
                 // SAFETY: AVX2 and FMA are available (checked above); `c` holds 8 values.
@@ -422,7 +409,7 @@ mod tests {
     #[test]
     fn transpose8_transposes() {
         use std::arch::x86_64::*;
-        if !has_avx2_fma() {
+        if !crate::cpu::avx2() {
             return;
         }
         let m: Vec<f32> = (0..64).map(|i| i as f32).collect();

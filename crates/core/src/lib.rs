@@ -12,6 +12,7 @@ pub mod atmosphere;
 pub mod closed_loop;
 pub mod cnn;
 pub mod config;
+pub mod cpu;
 pub mod dm;
 pub mod error;
 pub mod grid;

@@ -47,11 +47,12 @@ mod kernels;
 mod symmetric;
 mod worker;
 
+pub use crate::cpu::Tier;
 pub use calibrate::{
     calibrate, simulator_interaction_matrix, validation_coefficients, CalibrationOptions,
 };
 pub use factored::{y_column_major_order, FactoredMvm, FactoredOptions};
-pub use kernels::{BlockClaims, FastMvm, FastMvmOptions, Isa, Precision};
+pub use kernels::{BlockClaims, FastMvm, FastMvmOptions, Precision};
 pub use worker::{MvmHelper, MvmWorker};
 
 use crate::config::SimConfig;

@@ -691,23 +691,18 @@ fn fill_avx512(rng: &mut ChaCha8Rng, scale: f32, x: &mut [f32]) {
     fill_all::<true>(rng, scale, x)
 }
 
-#[cfg(target_arch = "x86_64")]
-fn has_avx512() -> bool {
-    use std::arch::is_x86_feature_detected as has;
-    has!("avx512f") && has!("avx512vl") && has!("avx512dq") && has!("avx512bw")
-}
-
 /// [`fill_all`] compiled for the widest vector extension the CPU has. The variants compute the
 /// same operations in the same order (no fused multiply-add; AVX-512's compress only moves
 /// data), so they give the same bits.
 fn poisson_fill(rng: &mut ChaCha8Rng, scale: f32, x: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if has_avx512() {
-            // SAFETY: the CPU has these features (checked just above).
+        if crate::cpu::avx512() {
+            // SAFETY: the CPU has these features (the AVX-512 tier needs F, VL, DQ, BW, AVX2
+            // and FMA; checked just above).
             return unsafe { fill_avx512(rng, scale, x) };
         }
-        if crate::kernels::has_avx2_fma() {
+        if crate::cpu::avx2() {
             // SAFETY: as above.
             return unsafe { fill_avx2(rng, scale, x) };
         }
@@ -989,11 +984,11 @@ mod tests {
         let mut variants: Vec<(&str, Fill)> = vec![("portable", fill_all::<false>)];
         #[cfg(target_arch = "x86_64")]
         {
-            if crate::kernels::has_avx2_fma() {
+            if crate::cpu::avx2() {
                 // SAFETY: the CPU has these features.
                 variants.push(("avx2", |r, s, x| unsafe { fill_avx2(r, s, x) }));
             }
-            if has_avx512() {
+            if crate::cpu::avx512() {
                 // SAFETY: as above.
                 variants.push(("avx512", |r, s, x| unsafe { fill_avx512(r, s, x) }));
             }

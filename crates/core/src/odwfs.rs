@@ -535,13 +535,13 @@ impl Odwfs {
     fn row_transforms_strips(&self, st: &Strips, phase: &[f32], ws: &mut OdwfsWorkspace) {
         if let Some(rows) = &st.rows {
             #[cfg(target_arch = "x86_64")]
-            if kernels::has_avx512() {
+            if crate::cpu::avx512() {
                 // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (checked just above).
                 unsafe { row_strips_avx512(self, st, rows, phase, ws) };
                 return;
             }
             #[cfg(target_arch = "x86_64")]
-            if kernels::has_avx2_fma() {
+            if crate::cpu::avx2() {
                 // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                 unsafe { row_strips_avx2(self, st, rows, phase, ws) };
                 return;
@@ -991,8 +991,7 @@ unsafe fn row_strips_avx2(
                         });
                         kernels::transpose8(&mut t);
                         for (j, tj) in t.iter().enumerate() {
-                            let d = (&mut ws.cols[b * n + y0 + 8 * lh + j]) as *mut Row
-                                as *mut f32;
+                            let d = (&mut ws.cols[b * n + y0 + 8 * lh + j]) as *mut Row as *mut f32;
                             // SAFETY: an aligned Row of 32 floats.
                             unsafe { _mm256_store_ps(d.add(part + 8 * kh), *tj) };
                         }
@@ -1579,14 +1578,14 @@ mod tests {
             }
         };
         #[cfg(target_arch = "x86_64")]
-        if kernels::has_avx2_fma() {
+        if crate::cpu::avx2() {
             let mut b = wfs.workspace();
             // SAFETY: AVX2 and FMA are available (checked just above).
             unsafe { row_strips_avx2(&wfs, st, rows, &phase, &mut b) };
             same(&b);
         }
         #[cfg(target_arch = "x86_64")]
-        if kernels::has_avx512() {
+        if crate::cpu::avx512() {
             let mut b = wfs.workspace();
             // SAFETY: AVX-512F, AVX2 and FMA are available (checked just above).
             unsafe { row_strips_avx512(&wfs, st, rows, &phase, &mut b) };

@@ -50,6 +50,7 @@ impl Simulator {
     /// Build the system described by `cfg`.
     pub fn new(cfg: &SimConfig) -> Result<Self> {
         cfg.validate()?;
+        crate::cpu::selection()?;
         let grid = Grid::new(cfg.pupil_pixels, cfg.diameter_m);
         let pupil_mask = grid.circular_mask(cfg.diameter_m);
         let amp = pupil_mask.iter().map(|&b| b as u8 as f32).collect();

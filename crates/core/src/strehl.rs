@@ -121,9 +121,14 @@ impl PupilMetrics {
 /// `out = [sum A cos(phi), sum A sin(phi), sum A phi]` over the spans, masked where `A = 0`.
 fn cis_moment(phase: &[f32], spans: &[(u32, u32)], amp: &[f32], out: &mut [f64; 3]) {
     #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
+    if crate::cpu::avx512() {
         // SAFETY: AVX-512F is available (checked just above).
         return unsafe { x86::cis_moment(phase, spans, amp, out) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        // SAFETY: AVX2 and FMA are available (checked just above).
+        return unsafe { x86::cis_moment_avx2(phase, spans, amp, out) };
     }
     cis_moment_portable(phase, spans, amp, out)
 }
@@ -131,9 +136,14 @@ fn cis_moment(phase: &[f32], spans: &[(u32, u32)], amp: &[f32], out: &mut [f64; 
 /// `out = [sum A d, sum A d^2]` with `d = phi - mean` over the spans, masked where `A = 0`.
 fn moments(phase: &[f32], spans: &[(u32, u32)], amp: &[f32], mean: f32, out: &mut [f64; 2]) {
     #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
+    if crate::cpu::avx512() {
         // SAFETY: AVX-512F is available (checked just above).
         return unsafe { x86::moments(phase, spans, amp, mean, out) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if crate::cpu::avx2() {
+        // SAFETY: AVX2 and FMA are available (checked just above).
+        return unsafe { x86::moments_avx2(phase, spans, amp, mean, out) };
     }
     moments_portable(phase, spans, amp, mean, out)
 }
@@ -207,13 +217,13 @@ fn moments_portable(
     *out = sum;
 }
 
-/// AVX-512 versions: the portable code's operations in the same order, 16 lanes per register
-/// (LLVM's auto-vectoriser interleaves the accumulators lane by lane there, which runs at
-/// scalar speed).
+/// AVX-512 and AVX2 versions: the portable code's operations in the same order, 16 lanes per
+/// register (AVX2: two registers of 8; LLVM's auto-vectoriser interleaves the accumulators lane
+/// by lane there, which runs at scalar speed).
 #[cfg(target_arch = "x86_64")]
 mod x86 {
     use super::{blocks, fold, LANES};
-    use crate::kernels::sincos_avx512;
+    use crate::kernels::{sincos_avx2, sincos_avx512};
     use std::arch::x86_64::*;
 
     #[inline(always)]
@@ -284,6 +294,94 @@ mod x86 {
             }
             sum[0] += fold(&lanes(s1));
             sum[1] += fold(&lanes(s2));
+        }
+        *out = sum;
+    }
+
+    /// The 16 lanes of two AVX2 registers (lanes 0..8, 8..16).
+    #[inline(always)]
+    fn lanes2(v: [__m256; 2]) -> [f32; LANES] {
+        // SAFETY: `[__m256; 2]` and `[f32; 16]` have the same size; every bit pattern is valid.
+        unsafe { std::mem::transmute::<[__m256; 2], [f32; LANES]>(v) }
+    }
+
+    /// `(amplitudes, phases)` of one chunk of exactly [`LANES`] values, as two halves.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    fn load2(ac: &[f32], pc: &[f32]) -> ([__m256; 2], [__m256; 2]) {
+        assert!(ac.len() == LANES && pc.len() == LANES);
+        // SAFETY: both slices hold 16 floats (asserted just above).
+        unsafe {
+            (
+                [
+                    _mm256_loadu_ps(ac.as_ptr()),
+                    _mm256_loadu_ps(ac.as_ptr().add(8)),
+                ],
+                [
+                    _mm256_loadu_ps(pc.as_ptr()),
+                    _mm256_loadu_ps(pc.as_ptr().add(8)),
+                ],
+            )
+        }
+    }
+
+    /// # Safety
+    /// AVX2 and FMA must be available.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn cis_moment_avx2(
+        phase: &[f32],
+        spans: &[(u32, u32)],
+        amp: &[f32],
+        out: &mut [f64; 3],
+    ) {
+        let mut sum = [0f64; 3];
+        let zero = _mm256_setzero_ps();
+        for (pb, ab) in blocks(phase, spans, amp) {
+            let (mut r, mut i, mut m) = ([zero; 2], [zero; 2], [zero; 2]);
+            for (pc, ac) in pb.chunks_exact(LANES).zip(ab.chunks_exact(LANES)) {
+                let (a, p) = load2(ac, pc);
+                for h in 0..2 {
+                    let live = _mm256_cmp_ps::<_CMP_NEQ_UQ>(a[h], zero);
+                    let v = _mm256_and_ps(live, p[h]);
+                    let (s, c) = sincos_avx2(v);
+                    r[h] = _mm256_add_ps(r[h], _mm256_mul_ps(a[h], c));
+                    i[h] = _mm256_add_ps(i[h], _mm256_mul_ps(a[h], s));
+                    m[h] = _mm256_add_ps(m[h], _mm256_mul_ps(a[h], v));
+                }
+            }
+            sum[0] += fold(&lanes2(r));
+            sum[1] += fold(&lanes2(i));
+            sum[2] += fold(&lanes2(m));
+        }
+        *out = sum;
+    }
+
+    /// # Safety
+    /// AVX2 and FMA must be available.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn moments_avx2(
+        phase: &[f32],
+        spans: &[(u32, u32)],
+        amp: &[f32],
+        mean: f32,
+        out: &mut [f64; 2],
+    ) {
+        let mut sum = [0f64; 2];
+        let (zero, vmean) = (_mm256_setzero_ps(), _mm256_set1_ps(mean));
+        for (pb, ab) in blocks(phase, spans, amp) {
+            let (mut s1, mut s2) = ([zero; 2], [zero; 2]);
+            for (pc, ac) in pb.chunks_exact(LANES).zip(ab.chunks_exact(LANES)) {
+                let (a, p) = load2(ac, pc);
+                for h in 0..2 {
+                    let live = _mm256_cmp_ps::<_CMP_NEQ_UQ>(a[h], zero);
+                    let d = _mm256_and_ps(live, _mm256_sub_ps(p[h], vmean));
+                    let ad = _mm256_mul_ps(a[h], d);
+                    s1[h] = _mm256_add_ps(s1[h], ad);
+                    s2[h] = _mm256_add_ps(s2[h], _mm256_mul_ps(ad, d));
+                }
+            }
+            sum[0] += fold(&lanes2(s1));
+            sum[1] += fold(&lanes2(s2));
         }
         *out = sum;
     }
@@ -477,6 +575,18 @@ mod tests {
             moments_portable(&ph, &m.spans, &m.amp, mean, &mut p2);
             moments(&ph, &m.spans, &m.amp, mean, &mut v2);
             assert_eq!(p2, v2);
+            #[cfg(target_arch = "x86_64")]
+            if crate::cpu::avx2() {
+                // SAFETY: AVX2 and FMA are available (checked just above).
+                unsafe { x86::moments_avx2(&ph, &m.spans, &m.amp, mean, &mut v2) };
+                assert_eq!(p2, v2, "AVX2");
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu::avx2() {
+            // SAFETY: AVX2 and FMA are available (checked just above).
+            unsafe { x86::cis_moment_avx2(&ph, &m.spans, &m.amp, &mut v3) };
+            assert_eq!(p3, v3, "AVX2");
         }
     }
 }

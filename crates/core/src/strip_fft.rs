@@ -132,13 +132,13 @@ impl StripFft {
             prune.lower_half_out,
         );
         #[cfg(target_arch = "x86_64")]
-        if crate::kernels::has_avx512() {
+        if crate::cpu::avx512() {
             // SAFETY: the CPU supports AVX-512F (checked just above); lengths checked.
             unsafe { avx512::strip_fft(src, data, tw, inv, zero, half) };
             return;
         }
         #[cfg(target_arch = "x86_64")]
-        if crate::kernels::has_avx2_fma() {
+        if crate::cpu::avx2() {
             // SAFETY: the CPU supports AVX2 and FMA (checked just above); lengths checked.
             unsafe { avx::strip_fft(src, data, tw, inv, zero, half) };
             return;

@@ -2,8 +2,8 @@
 //! global allocator).
 
 use nlwfs_core::cnn::{
-    random_model_bytes, random_model_bytes_calibrated, CnnForward, CnnInt8Forward, CnnIsa, CnnMode,
-    CnnModel, FcWeights, Int8Isa, Int8Options,
+    random_model_bytes, random_model_bytes_calibrated, CnnForward, CnnInt8Forward, CnnMode,
+    CnnModel, FcWeights, Int8Options, Tier,
 };
 
 mod common;
@@ -20,7 +20,7 @@ fn cnn_forward_does_not_allocate() {
         let mut bad = input.clone();
         bad[3] = f32::NAN;
         let mut out = vec![0f32; m];
-        for isa in [CnnIsa::Portable, CnnIsa::Avx2, CnnIsa::Avx512] {
+        for isa in [Tier::Portable, Tier::Avx2, Tier::Avx512] {
             let mut fwd = CnnForward::with_isa(&model, isa);
             fwd.forward(&input, &mut out).unwrap();
             let ((ok, nan_rejected), allocs) = allocations(|| {
@@ -47,7 +47,7 @@ fn cnn_int8_forward_does_not_allocate() {
         let mut bad = input.clone();
         bad[3] = f32::NAN;
         let mut out = vec![0f32; m];
-        for isa in Int8Isa::ALL {
+        for isa in Tier::ALL {
             for fc in FcWeights::ALL {
                 let opts = Int8Options {
                     fc,

@@ -3,7 +3,7 @@
 //! kernel levels, and no heap allocation per call.
 
 use nlwfs_core::mvm::{
-    simulator_interaction_matrix, y_column_major_order, FactoredOptions, FastMvmOptions, Isa, Mvm,
+    simulator_interaction_matrix, y_column_major_order, FactoredOptions, FastMvmOptions, Mvm, Tier,
 };
 use nlwfs_core::noise::{normal, stream_rng};
 use nlwfs_core::{SimConfig, Simulator};
@@ -44,7 +44,7 @@ fn factored_matches_dense_paper_size() {
             .unwrap();
     }
     let mut first: Option<Vec<f32>> = None;
-    for isa in Isa::all_available() {
+    for isa in Tier::all_available() {
         let fact = mvm
             .factored(
                 Some(&order),

@@ -956,6 +956,45 @@ fn validate_config(config_json: &str) -> PyResult<()> {
     SimConfig::from_json(config_json).map(|_| ()).map_err(to_py)
 }
 
+/// What the CPU has and which kernel tier each component runs (see `nlwfs_core::cpu`): a dict
+/// with `features` (name -> bool), `best` (the CPU's highest tier), `requested` (`NLWFS_ISA`, or
+/// None), `tier` (what runs) and `components` (kernel family -> tier).
+#[pyfunction]
+fn cpu_features(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyDict>> {
+    use nlwfs_core::cpu;
+    use pyo3::types::PyDict;
+    let s = cpu::selection().map_err(to_py)?;
+    let f = &s.features;
+    let feats = PyDict::new(py);
+    for (k, v) in [
+        ("avx2", f.avx2),
+        ("fma", f.fma),
+        ("avx512f", f.avx512f),
+        ("avx512bw", f.avx512bw),
+        ("avx512vl", f.avx512vl),
+        ("avx512dq", f.avx512dq),
+        ("avx512vnni", f.avx512vnni),
+        ("avx_vnni", f.avx_vnni),
+        ("amx_tile", f.amx_tile),
+        ("amx_int8", f.amx_int8),
+        ("amx_permitted", f.amx_permitted),
+    ] {
+        feats.set_item(k, v)?;
+    }
+    let comps = PyDict::new(py);
+    for (name, t) in cpu::components() {
+        comps.set_item(name, t.name())?;
+    }
+    let d = PyDict::new(py);
+    d.set_item("arch", std::env::consts::ARCH)?;
+    d.set_item("features", feats)?;
+    d.set_item("best", s.best.name())?;
+    d.set_item("requested", s.requested.map(|t| t.name()))?;
+    d.set_item("tier", s.tier.name())?;
+    d.set_item("components", comps)?;
+    Ok(d)
+}
+
 /// Number of threads of the global rayon pool.
 #[pyfunction]
 fn num_threads() -> usize {
@@ -964,11 +1003,14 @@ fn num_threads() -> usize {
 
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // An unknown NLWFS_ISA is a ValueError at import, before any kernel runs.
+    nlwfs_core::cpu::selection().map_err(to_py)?;
     m.add_class::<Simulator>()?;
     m.add_class::<Mvm>()?;
     m.add_class::<PyRealtime>()?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(cpu_features, m)?)?;
     m.add_function(wrap_pyfunction!(cnn_metadata, m)?)?;
     m.add_function(wrap_pyfunction!(closed_loop_runs, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

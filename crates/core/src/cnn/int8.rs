@@ -24,7 +24,7 @@
 //!   (u8 features x 4-bit weights in the same `vpdpbusd`), `acc2 = sum u x - 8 sum x`.
 //!
 //! Rounding is round-half-to-even everywhere. All integer sums are exact (or wrap identically),
-//! so every kernel set ([`Int8Isa`]) gives bit-identical outputs.
+//! so every kernel set ([`Tier`]) gives bit-identical outputs.
 //!
 //! Layouts: activations are channels-last bytes with a one-pixel border, `[h + 2][w + 2][c]`.
 //! A 3x3 convolution reads, per output pixel and kernel row `ky`, the `3 c` contiguous bytes of
@@ -33,13 +33,14 @@
 //! `[ky][group][cout = 32][4]` (the `vpdpbusd` layout: one broadcast group of 4 input bytes
 //! times 16 output channels x 4 weights per instruction).
 //!
-//! [`Int8Isa::Amx`] runs conv2..conv5 as AMX tile products (`cnn/int8_amx.rs`), conv1 and fc
+//! [`Tier::Amx`] runs conv2..conv5 as AMX tile products (`cnn/int8_amx.rs`), conv1 and fc
 //! on the VNNI kernels; its tiles read up to 32 bytes past a window, so the activation buffers
 //! carry `ACT_SLACK` zero bytes at the end (for every ISA).
 
 use serde_json::Value;
 
 use super::{feature_size, CnnModel, CHANNELS, HEAD_CHANNELS, IN_CHANNELS};
+use crate::cpu::{self, Tier};
 use crate::error::{Error, Result};
 use crate::kernels::rne_small;
 
@@ -109,61 +110,6 @@ impl std::ops::DerefMut for Bytes64 {
 impl PartialEq for Bytes64 {
     fn eq(&self, other: &Self) -> bool {
         **self == **other
-    }
-}
-
-/// Instruction set of the int8 kernels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Int8Isa {
-    /// Portable integer code.
-    Portable,
-    /// AVX2 (`vpmaddwd` on bytes widened to 16 bit).
-    Avx2,
-    /// AVX-512 VNNI (`vpdpbusd`, u8 x s8 into int32), with AVX-512F/BW.
-    Avx512Vnni,
-    /// AMX tiles (`tdpbusd`, the same u8 x s8 arithmetic) for conv2..conv5, the VNNI kernels
-    /// for the rest. Needs AMX-TILE/INT8, AVX-512 VNNI and (Linux) the process's permission
-    /// for the tile state, which [`Int8Isa::available`] requests once per process with
-    /// `arch_prctl(ARCH_REQ_XCOMP_PERM)`; false on other OSes.
-    Amx,
-}
-
-impl Int8Isa {
-    /// Every kernel set, slowest first.
-    pub const ALL: [Int8Isa; 4] = [
-        Int8Isa::Portable,
-        Int8Isa::Avx2,
-        Int8Isa::Avx512Vnni,
-        Int8Isa::Amx,
-    ];
-
-    /// The fastest kernel set this CPU supports.
-    pub fn detect() -> Self {
-        for isa in Self::ALL.into_iter().rev() {
-            if isa.available() {
-                return isa;
-            }
-        }
-        Int8Isa::Portable
-    }
-
-    /// Whether this CPU can run the kernels.
-    pub fn available(self) -> bool {
-        match self {
-            Int8Isa::Portable => true,
-            #[cfg(target_arch = "x86_64")]
-            Int8Isa::Avx2 => is_x86_feature_detected!("avx2"),
-            #[cfg(target_arch = "x86_64")]
-            Int8Isa::Avx512Vnni => {
-                is_x86_feature_detected!("avx512f")
-                    && is_x86_feature_detected!("avx512bw")
-                    && is_x86_feature_detected!("avx512vnni")
-            }
-            #[cfg(target_arch = "x86_64")]
-            Int8Isa::Amx => Int8Isa::Avx512Vnni.available() && super::int8_amx::available(),
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => false,
-        }
     }
 }
 
@@ -273,7 +219,7 @@ pub(super) struct QConv {
     /// The same as i16 (AVX2 kernels only; empty otherwise).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) w16: Vec<i16>,
-    /// AMX B tiles (conv2..conv5 with [`Int8Isa::Amx`] only; empty otherwise), see
+    /// AMX B tiles (conv2..conv5 with [`Tier::Amx`] only; empty otherwise), see
     /// `int8_amx::pack_weights`.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) wt: Vec<Line64>,
@@ -286,7 +232,7 @@ pub(super) struct QConv {
 /// int8 inference state; [`CnnInt8Forward::forward`] does not allocate.
 #[derive(Debug, Clone)]
 pub struct CnnInt8Forward {
-    isa: Int8Isa,
+    isa: Tier,
     options: Int8Options,
     n: usize,
     num_modes: usize,
@@ -318,7 +264,7 @@ pub struct CnnInt8Forward {
     pub(super) feat: Vec<u8>,
     /// fc accumulators, `R M`.
     pub(super) acc: Vec<i32>,
-    /// AMX int32 scratch (`int8_amx::SCRATCH_LINES` lines with [`Int8Isa::Amx`], else empty).
+    /// AMX int32 scratch (`int8_amx::SCRATCH_LINES` lines with [`Tier::Amx`], else empty).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     amx_scratch: Vec<Line64>,
 }
@@ -388,7 +334,7 @@ fn checked_mult(m: f64) -> Result<f32> {
 }
 
 /// Quantises conv `l` (0..5) of `model`; `s_in` / `s_out` are its activation scales.
-fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Int8Isa) -> Result<QConv> {
+fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -> Result<QConv> {
     let cin = if l == 0 { IN_CHANNELS } else { CHANNELS };
     let g = if l == 0 { G1 } else { G32 };
     let src = &model.conv_w[l]; // [ky][kx][cin][32]
@@ -423,13 +369,13 @@ fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Int8Isa
         }
         mult[o] = checked_mult(s_in * sw[o] / s_out)?;
     }
-    let w16 = if isa == Int8Isa::Avx2 {
+    let w16 = if isa == Tier::Avx2 {
         w.iter().map(|&v| i16::from(v)).collect()
     } else {
         Vec::new()
     };
     #[cfg(target_arch = "x86_64")]
-    let wt = if isa == Int8Isa::Amx && l > 0 {
+    let wt = if isa == Tier::Amx && l > 0 {
         super::int8_amx::pack_weights(&w, &bias)
     } else {
         Vec::new()
@@ -449,22 +395,22 @@ impl CnnInt8Forward {
     /// Quantises `model` (default [`Int8Options`]) and allocates every buffer, with the
     /// fastest kernels of this CPU. Errors when the model has no usable `int8_calibration`.
     pub fn new(model: &CnnModel) -> Result<Self> {
-        Self::with_options(model, Int8Isa::detect(), Int8Options::default())
+        Self::with_options(model, Tier::detect(), Int8Options::default())
     }
 
-    /// As [`CnnInt8Forward::new`] with the given kernels (portable code when the CPU lacks
-    /// `isa`).
-    pub fn with_isa(model: &CnnModel, isa: Int8Isa) -> Result<Self> {
+    /// As [`CnnInt8Forward::new`] with the given kernels: the highest int8 variant
+    /// ([`crate::cpu::CNN_INT8_TIERS`]) at or below both `isa` and the selected tier
+    /// ([`crate::cpu::tier`]).
+    pub fn with_isa(model: &CnnModel, isa: Tier) -> Result<Self> {
         Self::with_options(model, isa, Int8Options::default())
     }
 
     /// As [`CnnInt8Forward::with_isa`] with the given quantisation choices.
-    pub fn with_options(model: &CnnModel, isa: Int8Isa, options: Int8Options) -> Result<Self> {
-        let isa = if isa.available() {
-            isa
-        } else {
-            Int8Isa::Portable
-        };
+    pub fn with_options(model: &CnnModel, isa: Tier, options: Int8Options) -> Result<Self> {
+        cpu::selection()?;
+        // The highest variant of these kernels at or below both the request and the selected
+        // tier (`crate::cpu::tier`).
+        let isa = cpu::pick(cpu::CNN_INT8_TIERS, isa.min(cpu::tier()));
         let clips = calibration_clips(model, options.clip)?;
         // Activation scales: input symmetric int8, the rest unsigned 8 bit.
         let mut s = [0f64; 7];
@@ -552,8 +498,8 @@ impl CnnInt8Forward {
     }
 
     #[cfg(target_arch = "x86_64")]
-    fn amx_scratch(isa: Int8Isa) -> Vec<Line64> {
-        if isa == Int8Isa::Amx {
+    fn amx_scratch(isa: Tier) -> Vec<Line64> {
+        if isa == Tier::Amx {
             vec![Line64([0; 64]); super::int8_amx::SCRATCH_LINES]
         } else {
             Vec::new()
@@ -561,12 +507,12 @@ impl CnnInt8Forward {
     }
 
     #[cfg(not(target_arch = "x86_64"))]
-    fn amx_scratch(_isa: Int8Isa) -> Vec<Line64> {
+    fn amx_scratch(_isa: Tier) -> Vec<Line64> {
         Vec::new()
     }
 
     /// The kernels in use.
-    pub fn isa(&self) -> Int8Isa {
+    pub fn isa(&self) -> Tier {
         self.isa
     }
 
@@ -629,13 +575,13 @@ impl CnnInt8Forward {
         match self.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `with_options` only keeps an ISA the CPU supports.
-            Int8Isa::Avx512Vnni => unsafe { self.layers_vnni(runner) },
+            Tier::Avx512Vnni => unsafe { self.layers_vnni(runner) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            Int8Isa::Avx2 => unsafe { self.layers_avx2() },
+            Tier::Avx2 => unsafe { self.layers_avx2() },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above (AMX usable, with AVX-512 VNNI).
-            Int8Isa::Amx => unsafe { self.layers_amx(runner) },
+            Tier::Amx => unsafe { self.layers_amx(runner) },
             _ => self.layers_portable(),
         }
         self.fc(runner);
@@ -666,7 +612,7 @@ impl CnnInt8Forward {
                 [((y + 1) * np + 1) * IN_CHANNELS..((y + 1) * np + 1 + n) * IN_CHANNELS];
             let (rx, ry) = (&cx[y * n..(y + 1) * n], &cy[y * n..(y + 1) * n]);
             #[cfg(target_arch = "x86_64")]
-            if matches!(self.isa, Int8Isa::Avx512Vnni | Int8Isa::Amx) {
+            if matches!(self.isa, Tier::Avx512Vnni | Tier::Amx) {
                 // SAFETY: these ISAs are only kept where the CPU has AVX-512F/BW.
                 unsafe { super::int8_x86::quantise_row_avx512(rx, ry, s, dst) };
                 continue;
@@ -709,12 +655,10 @@ impl CnnInt8Forward {
                 match isa {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: `with_options` only keeps an ISA the CPU supports.
-                    Int8Isa::Avx512Vnni | Int8Isa::Amx => unsafe {
-                        super::int8_x86::fc_vnni(w, x, acc)
-                    },
+                    Tier::Avx512Vnni | Tier::Amx => unsafe { super::int8_x86::fc_vnni(w, x, acc) },
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: as above.
-                    Int8Isa::Avx2 => unsafe { super::int8_x86::fc_avx2(w, x, acc) },
+                    Tier::Avx2 => unsafe { super::int8_x86::fc_avx2(w, x, acc) },
                     _ => fc_portable(w, x, acc),
                 }
             }
@@ -725,12 +669,12 @@ impl CnnInt8Forward {
                 match isa {
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: as above.
-                    Int8Isa::Avx512Vnni | Int8Isa::Amx => unsafe {
+                    Tier::Avx512Vnni | Tier::Amx => unsafe {
                         super::int8_x86::fc4_vnni(w4, x, offset, acc)
                     },
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: as above.
-                    Int8Isa::Avx2 => unsafe { super::int8_x86::fc4_avx2(w4, x, offset, acc) },
+                    Tier::Avx2 => unsafe { super::int8_x86::fc4_avx2(w4, x, offset, acc) },
                     _ => fc4_portable(w4, x, offset, acc),
                 }
             }
@@ -752,7 +696,7 @@ impl CnnInt8Forward {
         use super::int8_amx::conv_amx_rows;
         use super::int8_x86::conv_vnni_rows;
         use std::sync::atomic::{AtomicBool, Ordering};
-        debug_assert!(matches!(self.isa, Int8Isa::Avx512Vnni | Int8Isa::Amx));
+        debug_assert!(matches!(self.isa, Tier::Avx512Vnni | Tier::Amx));
         let n = self.n;
         let h = feature_size(n);
         let (np, hp, s32) = (n + 2, h + 2, CHANNELS);
@@ -764,7 +708,7 @@ impl CnnInt8Forward {
             };
         let q = &self.conv[layer];
         let out = (SyncPtr(out.as_mut_ptr()), out.len());
-        let use_amx = self.isa == Int8Isa::Amx;
+        let use_amx = self.isa == Tier::Amx;
         let scratch = (
             SyncPtr(self.amx_scratch.as_mut_ptr()),
             self.amx_scratch.len(),
@@ -879,7 +823,7 @@ impl CnnInt8Forward {
     /// conv1 as [`Self::layers_vnni`], conv2..conv5 on AMX tiles (the fc: VNNI).
     ///
     /// # Safety
-    /// [`Int8Isa::Amx`] must be available.
+    /// [`Tier::Amx`] must be available.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
     unsafe fn layers_amx(&mut self, runner: Option<&dyn BlockRunner>) {

@@ -1,7 +1,7 @@
 //! AMX (Intel Advanced Matrix Extensions, `amx-tile` + `amx-int8`) kernels for the 3x3
 //! convolutions with 32 input channels (conv2..conv5); layouts and arithmetic: `int8.rs`.
 //!
-//! Availability ([`available`]): CPUID leaf 7 EDX bits 24/25 (AMX-TILE, AMX-INT8), XCR0 bits
+//! Availability (`crate::cpu`, tier `amx`): CPUID leaf 7 EDX bits 24/25 (AMX-TILE, AMX-INT8), XCR0 bits
 //! 17/18 (XTILECFG, XTILEDATA enabled by the OS) and, on Linux, the permission to use the tile
 //! data state, requested once per process with `arch_prctl(ARCH_REQ_XCOMP_PERM,
 //! XFEATURE_XTILEDATA)` (kernel >= 5.16; the permission is process-wide). Other OSes: false.
@@ -27,7 +27,6 @@
 
 use std::arch::asm;
 use std::arch::x86_64::*;
-use std::sync::OnceLock;
 
 use super::int8::{Line64, QConv};
 use super::CHANNELS;
@@ -45,60 +44,6 @@ pub(super) const W_LINES: usize = 3 * 2 * 2 * 16 + 2;
 pub(super) const SCRATCH_LINES: usize = 2 * 2 * 16 * CHANNELS * 4 / 64;
 /// int32 entries of one scratch buffer (2 blocks).
 const BUF: usize = 2 * 16 * CHANNELS;
-
-/// Whether the CPU has AMX-TILE and AMX-INT8, the OS enabled the tile state and (Linux) this
-/// process may use it; the permission is requested on the first call (cached).
-pub(super) fn available() -> bool {
-    static OK: OnceLock<bool> = OnceLock::new();
-    *OK.get_or_init(|| cpu_and_os_support() && request_permission())
-}
-
-fn cpu_and_os_support() -> bool {
-    let leaf0 = __cpuid(0);
-    if leaf0.eax < 7 {
-        return false;
-    }
-    let l1 = __cpuid(1);
-    let l7 = __cpuid_count(7, 0);
-    let osxsave = l1.ecx & (1 << 27) != 0;
-    let amx = l7.edx & (1 << 24) != 0 && l7.edx & (1 << 25) != 0;
-    if !(osxsave && amx) {
-        return false;
-    }
-    let (lo, _hi): (u32, u32);
-    // SAFETY: `xgetbv` with ecx = 0 (XCR0) is valid when CPUID reports OSXSAVE (checked).
-    unsafe {
-        asm!("xgetbv", in("ecx") 0u32, out("eax") lo, out("edx") _hi,
-             options(nomem, nostack, preserves_flags));
-    }
-    // XTILECFG (17) and XTILEDATA (18).
-    lo & (0b11 << 17) == 0b11 << 17
-}
-
-/// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0`.
-#[cfg(target_os = "linux")]
-fn request_permission() -> bool {
-    const SYS_ARCH_PRCTL: isize = 158;
-    const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
-    const XFEATURE_XTILEDATA: usize = 18;
-    let ret: isize;
-    // SAFETY: the arch_prctl system call with these arguments only changes the process's
-    // permitted xstate features (or fails with a negative errno); `syscall` clobbers rcx, r11.
-    unsafe {
-        asm!("syscall",
-             inlateout("rax") SYS_ARCH_PRCTL => ret,
-             in("rdi") ARCH_REQ_XCOMP_PERM,
-             in("rsi") XFEATURE_XTILEDATA,
-             lateout("rcx") _, lateout("r11") _,
-             options(nostack));
-    }
-    ret == 0
-}
-
-#[cfg(not(target_os = "linux"))]
-fn request_permission() -> bool {
-    false
-}
 
 /// Packs the `[3 ky][24 groups][32 cout][4]` conv weights into the B tiles (module docs).
 pub(super) fn pack_weights(w: &[i8], bias: &[i32; CHANNELS]) -> Vec<Line64> {

@@ -28,8 +28,12 @@ fn all_options() -> Vec<Int8Options> {
     v
 }
 
-fn available_isas() -> Vec<Int8Isa> {
-    Int8Isa::ALL.into_iter().filter(|i| i.available()).collect()
+/// The int8 kernel sets that run at the selected tier (each once).
+fn available_isas() -> Vec<Tier> {
+    Tier::all_available()
+        .into_iter()
+        .filter(|t| crate::cpu::CNN_INT8_TIERS.contains(t))
+        .collect()
 }
 
 #[test]
@@ -39,7 +43,7 @@ fn reference_activations_match_fp32_forward() {
     let acts = reference_activations(&model, &x).unwrap();
     assert_eq!(acts.len(), CALIBRATION_POINTS.len());
     let mut out = vec![0f32; 7];
-    CnnForward::with_isa(&model, CnnIsa::Portable)
+    CnnForward::with_isa(&model, Tier::Portable)
         .forward(&x, &mut out)
         .unwrap();
     assert!(rel_rms(&acts[7], &out) < 1e-5, "{:?} {:?}", acts[7], out);
@@ -50,17 +54,16 @@ fn reference_activations_match_fp32_forward() {
 
 #[test]
 fn isa_detection_is_consistent() {
-    let d = Int8Isa::detect();
+    let d = Tier::detect();
     assert!(d.available());
-    assert!(Int8Isa::Portable.available());
+    assert!(Tier::Portable.available());
     let model = calibrated(8, 3, 2);
-    for isa in Int8Isa::ALL {
+    for isa in Tier::ALL {
         let f = CnnInt8Forward::with_isa(&model, isa).unwrap();
-        if isa.available() {
-            assert_eq!(f.isa(), isa);
-        } else {
-            assert_eq!(f.isa(), Int8Isa::Portable);
-        }
+        // The highest int8 kernel set at or below the request and the selected tier.
+        let want = crate::cpu::pick(crate::cpu::CNN_INT8_TIERS, isa.min(Tier::detect()));
+        assert_eq!(f.isa(), want, "{isa}");
+        assert!(crate::cpu::CNN_INT8_TIERS.contains(&f.isa()));
     }
     eprintln!("int8 ISAs available: {:?}", available_isas());
 }
@@ -115,7 +118,7 @@ fn all_isas_bit_identical() {
 
 #[test]
 fn amx_bit_identical_to_portable_and_vnni() {
-    if !Int8Isa::Amx.available() {
+    if !Tier::Amx.available() {
         eprintln!("AMX not available (CPU, OS or permission); amx test skipped");
         return;
     }
@@ -134,12 +137,11 @@ fn amx_bit_identical_to_portable_and_vnni() {
                 fc,
                 ..Int8Options::default()
             };
-            let mut fwds: Vec<CnnInt8Forward> =
-                [Int8Isa::Portable, Int8Isa::Avx512Vnni, Int8Isa::Amx]
-                    .into_iter()
-                    .map(|i| CnnInt8Forward::with_options(&model, i, opts).unwrap())
-                    .collect();
-            assert_eq!(fwds[2].isa(), Int8Isa::Amx);
+            let mut fwds: Vec<CnnInt8Forward> = [Tier::Portable, Tier::Avx512Vnni, Tier::Amx]
+                .into_iter()
+                .map(|i| CnnInt8Forward::with_options(&model, i, opts).unwrap())
+                .collect();
+            assert_eq!(fwds[2].isa(), Tier::Amx);
             let mut inputs: Vec<Vec<f32>> =
                 (0..3).map(|s| random_int8_test_input(n, 300 + s)).collect();
             inputs.push(inputs[0].iter().map(|v| v * 4.0).collect());
@@ -171,13 +173,13 @@ fn amx_bit_identical_to_portable_and_vnni() {
 #[test]
 fn amx_requantisation_saturates_like_portable() {
     // Huge multipliers: f32(acc) * m beyond 2^31 or infinite must give 255 (or 0).
-    if !Int8Isa::Amx.available() {
+    if !Tier::Amx.available() {
         eprintln!("AMX not available (CPU, OS or permission); amx test skipped");
         return;
     }
     let (n, m) = (32, 20);
     let model = calibrated(n, m, 31);
-    let mut fwds: Vec<CnnInt8Forward> = [Int8Isa::Portable, Int8Isa::Avx512Vnni, Int8Isa::Amx]
+    let mut fwds: Vec<CnnInt8Forward> = [Tier::Portable, Tier::Avx512Vnni, Tier::Amx]
         .into_iter()
         .map(|i| CnnInt8Forward::with_isa(&model, i).unwrap())
         .collect();
@@ -224,7 +226,7 @@ fn int8_close_to_fp32_on_random_model() {
         let model = calibrated(n, m, seed);
         let mut f32fwd = CnnForward::new(&model);
         for opts in all_options() {
-            let mut q = CnnInt8Forward::with_options(&model, Int8Isa::detect(), opts).unwrap();
+            let mut q = CnnInt8Forward::with_options(&model, Tier::detect(), opts).unwrap();
             let (mut num, mut den) = (0f64, 0f64);
             for s in 0..16 {
                 // Not the calibration inputs (seeds 1000..).
@@ -313,7 +315,7 @@ fn unusable_calibration_is_an_error() {
             clip,
             ..Int8Options::default()
         };
-        let r = CnnInt8Forward::with_options(&with(Some(&w.to_string())), Int8Isa::Portable, opts);
+        let r = CnnInt8Forward::with_options(&with(Some(&w.to_string())), Tier::Portable, opts);
         assert!(r.is_err(), "{point}.{key} = {val} accepted");
     }
     // Absmax is still fine when only the percentile is bad.
@@ -322,10 +324,10 @@ fn unusable_calibration_is_an_error() {
         p["percentile"] = serde_json::json!(-1.0);
     }
     let m = with(Some(&w.to_string()));
-    assert!(CnnInt8Forward::with_options(&m, Int8Isa::Portable, Int8Options::default()).is_ok());
+    assert!(CnnInt8Forward::with_options(&m, Tier::Portable, Int8Options::default()).is_ok());
     assert!(CnnInt8Forward::with_options(
         &m,
-        Int8Isa::Portable,
+        Tier::Portable,
         Int8Options {
             clip: Int8Clip::Percentile,
             ..Int8Options::default()
@@ -425,7 +427,7 @@ fn int8_trained_model_accuracy() {
         );
     }
     for opts in all_options() {
-        let mut q = CnnInt8Forward::with_options(&model, Int8Isa::detect(), opts).unwrap();
+        let mut q = CnnInt8Forward::with_options(&model, Tier::detect(), opts).unwrap();
         let (mut e2, mut r2, mut t2, mut per) = (0f64, 0f64, 0f64, Vec::new());
         for i in 0..count {
             let x = &frames[i * 2 * n * n..(i + 1) * 2 * n * n];
@@ -506,7 +508,7 @@ fn shared_layers_on_other_threads_give_the_same_bits() {
 #[cfg(target_arch = "x86_64")]
 #[test]
 fn vector_input_quantisation_matches_portable() {
-    if !Int8Isa::Avx512Vnni.available() {
+    if !Tier::Avx512Vnni.available() {
         return;
     }
     let s = 0.0123f32;
@@ -553,7 +555,7 @@ fn fc_storage_error_follows_its_weight_step() {
             ..Int8Options::default()
         };
         let s6 = calibration_clips(&model, opts.clip).unwrap()[6] / 255.0;
-        let mut q = CnnInt8Forward::with_options(&model, Int8Isa::detect(), opts).unwrap();
+        let mut q = CnnInt8Forward::with_options(&model, Tier::detect(), opts).unwrap();
         let (mut e2, mut r2) = (0f64, 0f64);
         for s in 0..8 {
             let x = random_int8_test_input(n, 7000 + s);
@@ -624,13 +626,13 @@ fn int4_rows_pack_every_value_in_place() {
     assert_eq!(acc[0], want);
     #[cfg(target_arch = "x86_64")]
     {
-        if Int8Isa::Avx2.available() {
+        if Tier::Avx2.available() {
             let mut a = [0i32];
             // SAFETY: AVX2 is available.
             unsafe { super::int8_x86::fc4_avx2(&packed, &x, offset, &mut a) };
             assert_eq!(a[0], want);
         }
-        if Int8Isa::Avx512Vnni.available() {
+        if Tier::Avx512Vnni.available() {
             let mut a = [0i32];
             // SAFETY: AVX-512 VNNI is available.
             unsafe { super::int8_x86::fc4_vnni(&packed, &x, offset, &mut a) };

@@ -75,7 +75,7 @@ fn check_against_reference(n: usize, m: usize) {
         scale > 1e-3,
         "degenerate test network (output scale {scale})"
     );
-    for isa in [CnnIsa::Portable, CnnIsa::Avx2, CnnIsa::Avx512] {
+    for isa in [Tier::Portable, Tier::Avx2, Tier::Avx512] {
         let mut fwd = CnnForward::with_isa(&model, isa);
         let mut out = vec![0f32; m];
         // Twice: buffers are reused and must give the same result.
@@ -300,7 +300,7 @@ fn cnn_latency_paper_size() {
     let model = CnnModel::from_bytes(&bytes, "mem", None).unwrap();
     let input = random_input(n, 4);
     let mut out = vec![0f32; m];
-    for isa in [CnnIsa::Portable, CnnIsa::Avx2, CnnIsa::Avx512] {
+    for isa in [Tier::Portable, Tier::Avx2, Tier::Avx512] {
         if !isa.available() {
             continue;
         }

@@ -36,8 +36,9 @@
 
 #[cfg(target_arch = "x86_64")]
 use super::kernels::reduce8_avx as reduce8;
-use super::kernels::{tree16, FastMvm, FastMvmOptions, Isa, Precision};
+use super::kernels::{tree16, FastMvm, FastMvmOptions, Precision};
 use super::symmetric::{SymMatrix, SymScratch};
+use crate::cpu::{self, Tier};
 use crate::error::{Error, Result};
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -61,8 +62,8 @@ pub struct FactoredOptions {
     pub threshold: f64,
     /// Storage of `G^-1` ([`Precision::F32`] or [`Precision::I16`]).
     pub ginv_precision: Precision,
-    /// Kernel level; `None` picks [`Isa::detect`]. An unavailable level is an error.
-    pub isa: Option<Isa>,
+    /// Kernel level; `None` picks [`Tier::detect`]. An unavailable level is an error.
+    pub isa: Option<Tier>,
 }
 
 impl Default for FactoredOptions {
@@ -122,7 +123,7 @@ struct Data {
     /// `G^-1`, row-major fp32 (to build the int16 appliers of clones).
     ginv: Vec<f32>,
     ginv_precision: Precision,
-    isa: Isa,
+    isa: Tier,
 }
 
 /// Pre-allocated real-time applier of `out = G^-1 (A^T s)` (see the module docs).
@@ -231,13 +232,19 @@ impl FactoredMvm {
                 "G^-1 needs fp32 or int16 (int8 loses the cancellation in G^-1 y)",
             ));
         }
-        let isa = opts.isa.unwrap_or_else(Isa::detect);
+        cpu::selection()?;
+        let isa = opts.isa.unwrap_or_else(Tier::detect);
         if !isa.available() {
             return Err(Error::value(
                 "isa",
-                format!("{isa:?} is not supported by this CPU"),
+                format!(
+                    "{isa} is not available (this CPU and NLWFS_ISA allow up to {})",
+                    cpu::tier()
+                ),
             ));
         }
+        // The highest variant of these kernels at or below the requested tier.
+        let isa = cpu::pick(cpu::FLOAT_TIERS, isa);
         let mut ofs = Vec::with_capacity(n_act + 1);
         let mut ofs8 = Vec::with_capacity(n_act + 1);
         let (mut idx, mut idx8) = (Vec::new(), Vec::new());
@@ -409,10 +416,10 @@ impl FactoredMvm {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the ISA was checked in `new`; the chunk indices are below
             // `sp.len() / 16` and the value buffers hold 16 values per chunk (by construction).
-            Isa::Avx512 | Isa::Avx512Vnni => unsafe { dots_avx512(&ch, sp, y) },
+            Tier::Avx512 | Tier::Avx512Vnni => unsafe { dots_avx512(&ch, sp, y) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            Isa::Avx2 => unsafe { dots_avx2(&ch, sp, y) },
+            Tier::Avx2 => unsafe { dots_avx2(&ch, sp, y) },
             _ => dots_portable(&ch, sp, y),
         }
     }
@@ -426,7 +433,7 @@ impl FactoredMvm {
         self.data.n_meas
     }
     /// Kernel level.
-    pub fn isa(&self) -> Isa {
+    pub fn isa(&self) -> Tier {
         self.data.isa
     }
     /// Fraction of the entries of `A` stored (whole chunks).
@@ -765,7 +772,7 @@ mod tests {
             .collect();
         let want = dense(&a, &ginv, n_meas, n_act, &s);
         let mut outs = Vec::new();
-        for isa in Isa::all_available() {
+        for isa in Tier::all_available() {
             let f = FactoredMvm::new(
                 &a,
                 n_meas,

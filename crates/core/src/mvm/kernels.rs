@@ -31,6 +31,7 @@
 // AVX-512 intrinsics and `target_feature(enable = "avx512*")` are stable since Rust 1.89, the
 // workspace's minimum Rust version.
 
+use crate::cpu::{self, Tier};
 use crate::error::{Error, Result};
 use std::cell::UnsafeCell;
 use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicU64, AtomicUsize, Ordering};
@@ -75,54 +76,6 @@ impl Precision {
     }
 }
 
-/// Instruction-set level of a kernel.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Isa {
-    /// Portable scalar code (the reference).
-    Scalar,
-    /// x86-64 AVX2 + FMA.
-    Avx2,
-    /// x86-64 AVX-512 F + BW (int8 path: `vpmaddwd` + `vpaddd`).
-    Avx512,
-    /// x86-64 AVX-512 F + BW + VNNI (int8 path: `vpdpwssd`; float paths as [`Isa::Avx512`]).
-    Avx512Vnni,
-}
-
-impl Isa {
-    /// Whether this CPU can run the kernels of this level.
-    pub fn available(self) -> bool {
-        match self {
-            Isa::Scalar => true,
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => {
-                is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bw")
-            }
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512Vnni => Isa::Avx512.available() && is_x86_feature_detected!("avx512vnni"),
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => false,
-        }
-    }
-
-    /// The best level this CPU supports.
-    pub fn detect() -> Isa {
-        [Isa::Avx512Vnni, Isa::Avx512, Isa::Avx2]
-            .into_iter()
-            .find(|i| i.available())
-            .unwrap_or(Isa::Scalar)
-    }
-
-    /// Every level this CPU supports, scalar first.
-    pub fn all_available() -> Vec<Isa> {
-        [Isa::Scalar, Isa::Avx2, Isa::Avx512, Isa::Avx512Vnni]
-            .into_iter()
-            .filter(|i| i.available())
-            .collect()
-    }
-}
-
 /// Options of a [`FastMvm`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FastMvmOptions {
@@ -132,8 +85,8 @@ pub struct FastMvmOptions {
     /// thread share the row blocks (about half each when the worker has a core to itself; the
     /// caller does the rest when it has not). Ignored (1) for matrices of at most 16 rows.
     pub threads: usize,
-    /// Kernel level; `None` picks [`Isa::detect`]. An unavailable level is an error.
-    pub isa: Option<Isa>,
+    /// Kernel level; `None` picks [`Tier::detect`]. An unavailable level is an error.
+    pub isa: Option<Tier>,
     /// How long the idle worker busy-waits for the next call before it parks (2 threads only).
     /// Calls that come sooner than this after the previous one avoid the wake-up latency
     /// (~10-50 us) of a parked thread, at the price of keeping a core busy meanwhile.
@@ -302,12 +255,12 @@ impl Weights {
 /// Max over `bits(s_j) & 0x7fff_ffff`. For non-negative floats the integer order is the float
 /// order, so this is the bit pattern of `max |s_j|`; it is `>= 0x7f80_0000` iff some element is
 /// infinite or NaN. Exact, hence identical in every variant.
-fn max_abs_bits(isa: Isa, s: &[f32]) -> u32 {
+fn max_abs_bits(isa: Tier, s: &[f32]) -> u32 {
     match isa {
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 | Isa::Avx512Vnni => unsafe { max_abs_bits_avx512(s) },
+        Tier::Avx512 | Tier::Avx512Vnni => unsafe { max_abs_bits_avx512(s) },
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { max_abs_bits_avx2(s) },
+        Tier::Avx2 => unsafe { max_abs_bits_avx2(s) },
         _ => max_abs_bits_scalar(s),
     }
 }
@@ -370,13 +323,13 @@ unsafe fn max_abs_bits_avx2(s: &[f32]) -> u32 {
 }
 
 /// Quantise `s` to `q_j = clamp(rne(s_j * inv), -32767, 32767)` into `xq[..s.len()]`.
-fn quantise_input(isa: Isa, s: &[f32], inv: f32, xq: &mut [i16]) {
+fn quantise_input(isa: Tier, s: &[f32], inv: f32, xq: &mut [i16]) {
     debug_assert!(xq.len() >= s.len());
     match isa {
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 | Isa::Avx512Vnni => unsafe { quantise_input_avx512(s, inv, xq) },
+        Tier::Avx512 | Tier::Avx512Vnni => unsafe { quantise_input_avx512(s, inv, xq) },
         #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => unsafe { quantise_input_avx2(s, inv, xq) },
+        Tier::Avx2 => unsafe { quantise_input_avx2(s, inv, xq) },
         _ => quantise_input_scalar(s, inv, xq),
     }
 }
@@ -1019,7 +972,7 @@ mod x86_int {
 /// `xq`/`xdq` the quantised input and its dequantisation step (I8 only).
 fn compute_rows(
     w: &Weights,
-    isa: Isa,
+    isa: Tier,
     r0: usize,
     r1: usize,
     x: &[f32],
@@ -1031,31 +984,31 @@ fn compute_rows(
     debug_assert!(xq.len() >= w.stride);
     match (w.precision, isa) {
         #[cfg(target_arch = "x86_64")]
-        (Precision::F32, Isa::Avx512 | Isa::Avx512Vnni) => unsafe {
+        (Precision::F32, Tier::Avx512 | Tier::Avx512Vnni) => unsafe {
             x86_float::float_rows_avx512::<f32>(w, r0, r1, x, out)
         },
         #[cfg(target_arch = "x86_64")]
-        (Precision::I16, Isa::Avx512 | Isa::Avx512Vnni) => unsafe {
+        (Precision::I16, Tier::Avx512 | Tier::Avx512Vnni) => unsafe {
             x86_float::float_rows_avx512::<i16>(w, r0, r1, x, out)
         },
         #[cfg(target_arch = "x86_64")]
-        (Precision::F32, Isa::Avx2) => unsafe {
+        (Precision::F32, Tier::Avx2) => unsafe {
             x86_float::float_rows_avx2::<f32>(w, r0, r1, x, out)
         },
         #[cfg(target_arch = "x86_64")]
-        (Precision::I16, Isa::Avx2) => unsafe {
+        (Precision::I16, Tier::Avx2) => unsafe {
             x86_float::float_rows_avx2::<i16>(w, r0, r1, x, out)
         },
         #[cfg(target_arch = "x86_64")]
-        (Precision::I8, Isa::Avx512Vnni) => unsafe {
+        (Precision::I8, Tier::Avx512Vnni) => unsafe {
             x86_int::i8_rows_avx512vnni(w, r0, r1, xq, xdq, out)
         },
         #[cfg(target_arch = "x86_64")]
-        (Precision::I8, Isa::Avx512) => unsafe {
+        (Precision::I8, Tier::Avx512) => unsafe {
             x86_int::i8_rows_avx512bw(w, r0, r1, xq, xdq, out)
         },
         #[cfg(target_arch = "x86_64")]
-        (Precision::I8, Isa::Avx2) => unsafe { x86_int::i8_rows_avx2(w, r0, r1, xq, xdq, out) },
+        (Precision::I8, Tier::Avx2) => unsafe { x86_int::i8_rows_avx2(w, r0, r1, xq, xdq, out) },
         (Precision::F32, _) => float_rows_scalar::<f32>(w, r0, r1, x, out),
         (Precision::I16, _) => float_rows_scalar::<i16>(w, r0, r1, x, out),
         (Precision::I8, _) => i8_rows_scalar(w, r0, r1, xq, xdq, out),
@@ -1169,7 +1122,7 @@ impl BlockClaims {
 /// LRU-like cache smaller than the data never hits). Results do not depend on the order.
 struct Inner {
     w: Weights,
-    isa: Isa,
+    isa: Tier,
     /// Number of blocks.
     nb: usize,
     /// Quantised input (I8), `stride` elements, zero past `n_cols`. Written only by the caller
@@ -1367,13 +1320,19 @@ impl FastMvm {
                 format!("must be 1 or 2, got {}", opts.threads),
             ));
         }
-        let isa = opts.isa.unwrap_or_else(Isa::detect);
+        cpu::selection()?;
+        let isa = opts.isa.unwrap_or_else(Tier::detect);
         if !isa.available() {
             return Err(Error::value(
                 "isa",
-                format!("{isa:?} is not supported by this CPU"),
+                format!(
+                    "{isa} is not available (this CPU and NLWFS_ISA allow up to {})",
+                    cpu::tier()
+                ),
             ));
         }
+        // The highest variant of these kernels at or below the requested tier.
+        let isa = cpu::pick(cpu::VNNI_TIERS, isa);
         if n_rows.div_ceil(BLK) as u64 > CLAIM_MASK {
             return Err(Error::shape(
                 "r",
@@ -1556,7 +1515,7 @@ impl FastMvm {
         self.inner.w.precision
     }
     /// Kernel level in use.
-    pub fn isa(&self) -> Isa {
+    pub fn isa(&self) -> Tier {
         self.inner.isa
     }
     /// 1 or 2 (2 only when asked for and `n_rows > 16`).
@@ -1633,7 +1592,7 @@ mod tests {
             .collect()
     }
 
-    fn opts(precision: Precision, isa: Isa, threads: usize) -> FastMvmOptions {
+    fn opts(precision: Precision, isa: Tier, threads: usize) -> FastMvmOptions {
         FastMvmOptions {
             precision,
             threads,
@@ -1645,7 +1604,7 @@ mod tests {
     #[test]
     fn mvm_kernels_equal_scalar_fallback() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let isas = Isa::all_available();
+        let isas = Tier::all_available();
         eprintln!("available kernel levels: {isas:?}");
         let shapes = [
             (1, 1),
@@ -1668,7 +1627,7 @@ mod tests {
                 s[2] = 2.0 * 0.5 / 32767.0;
             }
             for p in [Precision::F32, Precision::I16, Precision::I8] {
-                let reference = FastMvm::new(&r, nr, nc, opts(p, Isa::Scalar, 1)).unwrap();
+                let reference = FastMvm::new(&r, nr, nc, opts(p, Tier::Portable, 1)).unwrap();
                 let mut want = vec![0.0f32; nr];
                 reference.apply(&s, &mut want).unwrap();
                 // Sanity of the reference itself against an f64 dot with the stored weights.
@@ -1725,7 +1684,7 @@ mod tests {
             };
             let mut qw = vec![0i16; n];
             quantise_input_scalar(&s, inv, &mut qw);
-            for isa in Isa::all_available() {
+            for isa in Tier::all_available() {
                 assert_eq!(max_abs_bits(isa, &s), want, "{isa:?} n={n}");
                 let mut q = vec![0i16; n];
                 quantise_input(isa, &s, inv, &mut q);
@@ -1742,7 +1701,7 @@ mod tests {
     fn mvm_apply_rejects_bad_input() {
         let r = vec![1.0f32; 12 * 5];
         for p in [Precision::F32, Precision::I16, Precision::I8] {
-            for isa in Isa::all_available() {
+            for isa in Tier::all_available() {
                 for threads in [1, 2] {
                     let m = FastMvm::new(&r, 12, 5, opts(p, isa, threads)).unwrap();
                     let mut out = vec![0.0; 12];
@@ -1780,7 +1739,7 @@ mod tests {
         let (nr, nc) = (100, 257);
         let r = rand_vec(&mut rng, nr * nc, 1.0);
         for p in [Precision::F32, Precision::I8] {
-            let one = FastMvm::new(&r, nr, nc, opts(p, Isa::detect(), 1)).unwrap();
+            let one = FastMvm::new(&r, nr, nc, opts(p, Tier::detect(), 1)).unwrap();
             for (spin_us, alternate) in [(0u64, true), (20, true), (2000, false)] {
                 let o = FastMvmOptions {
                     precision: p,

@@ -110,7 +110,7 @@ impl SymMatrix {
 fn sym_rows(ofs: &[usize], vals: &[[f32; L]], x: &[[f32; L]], y: &mut [[f32; L]]) {
     assert!(ofs.len() <= x.len().min(y.len()) * L + 1);
     #[cfg(target_arch = "x86_64")]
-    if crate::kernels::has_avx512() {
+    if crate::cpu::avx512() {
         // SAFETY: AVX-512F and FMA are available (checked just above).
         return unsafe { sym_rows_avx512(ofs, vals, x, y) };
     }

@@ -1,0 +1,45 @@
+"""Which CPU features nlwfs detected and which kernel tier each component runs.
+
+The Rust core reads the CPU once per process and runs every hot kernel at the highest tier the
+CPU supports (``portable`` < ``avx2`` < ``avx512`` < ``avx512vnni`` < ``amx``), capped by the
+environment variable ``NLWFS_ISA`` (set it before ``import nlwfs``; an unknown value raises
+``ValueError`` at import). Benchmarks print :func:`cpu_summary` next to their numbers.
+"""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+from . import _native
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def cpu_features() -> dict[str, object]:
+    """What the CPU has and which kernel tier runs.
+
+    Returns a dict: ``cpu`` (model name), ``arch``, ``features`` (name -> bool: avx2, fma,
+    avx512f/bw/vl/dq, avx512vnni, avx_vnni, amx_tile, amx_int8, amx_permitted), ``best`` (the
+    CPU's highest tier), ``requested`` (``NLWFS_ISA`` or None), ``tier`` (what runs: the lower
+    of the two) and ``components`` (kernel family -> the tier it runs; a family without a
+    variant at ``tier`` runs its highest one below).
+    """
+    d = dict(_native.cpu_features())
+    d = {"cpu": _cpu_model(), **d}
+    return d
+
+
+def cpu_summary() -> str:
+    """One line for benchmark output: CPU model, the tier that runs and the CPU's best."""
+    d = cpu_features()
+    req = f", NLWFS_ISA={d['requested']}" if d["requested"] else ""
+    return f"{d['cpu']}; kernel tier {d['tier']} (CPU best {d['best']}{req})"
