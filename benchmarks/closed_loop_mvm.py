@@ -15,6 +15,7 @@ import json
 import time
 
 import nlwfs
+from nlwfs.cpu import cpu_summary
 
 PAPER_MVM = {  # Table 2, MVM columns (%), beta -> {(r0 cm, v): (mean, std)}
     1 / 3: {
@@ -46,7 +47,11 @@ def main() -> None:
     t0 = time.perf_counter()
     mvm = nlwfs.Mvm.calibrate(sim, seed=a.seed)
     t_cal = time.perf_counter() - t0
-    print(f"{sim}\nMVM calibrated in {t_cal:.1f} s: alpha = {mvm.alpha:.4g} (paper rule)")
+    cpu = nlwfs.cpu_features()
+    print(
+        f"{sim}\n{cpu_summary()}\n"
+        f"MVM calibrated in {t_cal:.1f} s: alpha = {mvm.alpha:.4g} (paper rule)"
+    )
     paper = {k: v for k, v in PAPER_MVM.items() if abs(k - a.beta) < 1e-9}
     paper = next(iter(paper.values()), {})
     rows = []
@@ -69,11 +74,15 @@ def main() -> None:
             rows.append({"r0_cm": r0, "v_ms": v, **s, "paper": ref, "ms_per_iter_core": ms})
     print(
         f"\nalpha = {mvm.alpha:.4g}; {a.runs} runs x {a.iterations} iterations, mean of the last "
-        f"100; {nlwfs._native.num_threads()} threads"
+        f"100; {nlwfs._native.num_threads()} threads, nlwfs kernel tier {cpu['tier']}"
     )
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"alpha": mvm.alpha, "calibration_s": t_cal, "rows": rows}, f, indent=1)
+            json.dump(
+                {"alpha": mvm.alpha, "calibration_s": t_cal, "rows": rows, "cpu_features": cpu},
+                f,
+                indent=1,
+            )
 
 
 if __name__ == "__main__":

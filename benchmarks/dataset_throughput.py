@@ -26,6 +26,7 @@ import nlwfs
 import numpy as np
 import zarr
 from nlwfs import dataset as D
+from nlwfs.cpu import cpu_summary
 from zarr.codecs import BloscCodec, ZstdCodec
 
 
@@ -56,8 +57,12 @@ def main() -> None:
         "loadavg_before": os.getloadavg(),
         "nlwfs": nlwfs.__version__,
         "zarr": zarr.__version__,
+        "cpu_features": nlwfs.cpu_features(),
     }
-    print(f"{sim}; {n} samples, chunks of {cs}, {os.cpu_count()} CPUs, load {os.getloadavg()}")
+    print(
+        f"{sim}; {n} samples, chunks of {cs}, {os.cpu_count()} CPUs, load {os.getloadavg()}; "
+        f"{cpu_summary()}"
+    )
     scratch = Path(args.dir or tempfile.mkdtemp(prefix="nlwfs-bench-"))
     scratch.mkdir(parents=True, exist_ok=True)
     try:

@@ -62,6 +62,7 @@ from typing import Any
 
 import nlwfs
 import numpy as np
+from nlwfs.cpu import cpu_summary
 
 HERE = Path(__file__).resolve().parent
 THREADS = (1, 2)
@@ -93,8 +94,11 @@ def machine_info() -> dict[str, Any]:
         affinity = len(os.sched_getaffinity(0))
     except AttributeError:
         affinity = None
+    cpu = nlwfs.cpu_features()
     return {
         "cpu_model": cpu_model(),
+        "cpu_features": cpu,
+        "kernel_tier": cpu["tier"],
         "cpus": os.cpu_count(),
         "cpus_usable": affinity,
         "load_average_start": load,
@@ -754,6 +758,7 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
         f"{info['cpus']} cpus"
     )
     print(title)
+    print(f"nlwfs: {cpu_summary()}")
     print(
         f"nlwfs {nlwfs.__version__}, torch {torch.__version__}, onnxruntime "
         f"{info['versions']['onnxruntime']}, numpy {np.__version__}; "
@@ -794,7 +799,8 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
         s8n = q["speedup_vs_ort_int8_numpy"]
         s8nt = f"{s8n:.1f}x" if s8n else "n/a"
         print(
-            f"{t} thread(s): best nlwfs CNN+MVM ({q['nlwfs_best']}) p50 "
+            f"{t} thread(s): best nlwfs CNN+MVM ({q['nlwfs_best']}, kernel tier "
+            f"{info['kernel_tier']}) p50 "
             f"{q['nlwfs_best_p50_us']:,.1f} us; vs ORT int8 + torch.mv {s8t}, "
             f"vs ORT int8 + numpy {s8nt}, vs torch eager + mv "
             f"{q['speedup_vs_torch_eager']:.1f}x"

@@ -22,6 +22,7 @@ import time
 
 import nlwfs
 import numpy as np
+from nlwfs.cpu import cpu_summary
 
 PRECISIONS = ("fp32", "int16", "int16-factored", "int8")
 
@@ -41,7 +42,7 @@ def main() -> None:
     mvm = nlwfs.Mvm.calibrate(sim, seed=0)
     print(
         f"nlwfs {nlwfs.__version__}, python {platform.python_version()}, "
-        f"{os.cpu_count()} cpus, {platform.platform()}"
+        f"{os.cpu_count()} cpus, {platform.platform()}; {cpu_summary()}"
     )
     print(
         f"{sim}\nMVM alpha = {mvm.alpha:.4g} (paper rule); {a.runs} paired runs per cell, "
@@ -83,13 +84,14 @@ def main() -> None:
                 )
     print(
         "(ms/iter: wall time of the whole call, all runs in parallel, divided by the "
-        "iterations of one run)"
+        f"iterations of one run; nlwfs kernel tier {nlwfs.cpu_features()['tier']})"
     )
     if a.json:
         with open(a.json, "w") as f:
             json.dump(
                 {
                     "version": nlwfs.__version__,
+                    "cpu_features": nlwfs.cpu_features(),
                     "alpha": mvm.alpha,
                     "args": vars(a),
                     "results": results,

@@ -83,6 +83,7 @@ import numpy as np  # noqa: E402
 # Beside this file: latency.py (the machine's description) and vs_hcipy.py (the paper's g-ODWFS
 # from hcipy propagators).
 from latency import cpu_model  # noqa: E402
+from nlwfs.cpu import cpu_summary  # noqa: E402
 from vs_hcipy import HcipyODWFS  # noqa: E402
 
 STAGES = (
@@ -432,6 +433,7 @@ def main() -> None:
         v["speedup_median"] = float(np.median(r))
     load_after = os.getloadavg()
     threads = int(nlwfs._native.num_threads())
+    cpu = nlwfs.cpu_features()
 
     # -- report ---------------------------------------------------------------------------------
     print(
@@ -439,7 +441,7 @@ def main() -> None:
         f"(numpy {np.__version__}, python {platform.python_version()})"
     )
     print(
-        f"machine: {cpu_model()}, {os.cpu_count()} cpus, {platform.platform()}; "
+        f"machine: {cpu_summary()}, {os.cpu_count()} cpus, {platform.platform()}; "
         f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after"
     )
     print(
@@ -476,8 +478,9 @@ def main() -> None:
     print()
     t_hc = hc["total_median_ms"]
     win = f"S% {window[0]}-{window[1]}"
+    head = f"loop (nlwfs tier {cpu['tier']})"
     print(
-        f"{'loop':<{w}} {'ms/iter':>10} {'vs hcipy':>10} {'range':>13} {'S% last100':>11} "
+        f"{head:<{w}} {'ms/iter':>10} {'vs hcipy':>10} {'range':>13} {'S% last100':>11} "
         f"{win:>11} {'clipped':>8}"
     )
     print(
@@ -522,6 +525,8 @@ def main() -> None:
                 "platform": platform.platform(),
                 "loadavg_before": list(load_before),
                 "loadavg_after": list(load_after),
+                "cpu_features": cpu,
+                "kernel_tier": cpu["tier"],
             },
             "config": cfg.to_dict(),
             "mvm": {"alpha": mvm.alpha, "calibration_s": t_cal, "hcipy_dtype": "float32"},

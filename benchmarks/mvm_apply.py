@@ -53,6 +53,7 @@ from typing import Any
 import nlwfs
 import numpy as np
 from latency import BlasThreads as _OpenBlasSetter  # benchmarks/latency.py, beside this file
+from nlwfs.cpu import cpu_summary
 
 HERE = Path(__file__).resolve().parent
 THREADS = (1, 2)
@@ -95,10 +96,13 @@ def machine_info() -> dict[str, Any]:
         affinity = len(os.sched_getaffinity(0))
     except AttributeError:
         affinity = None
+    cpu = nlwfs.cpu_features()
     return {
         "platform": platform.platform(),
         "python": platform.python_version(),
         "cpu_model": ls.get("Model name") or platform.processor() or platform.machine(),
+        "cpu_features": cpu,
+        "kernel_tier": cpu["tier"],
         "cpus": os.cpu_count(),
         "cpus_usable": affinity,
         "caches": {k: ls[k] for k in ("L1d cache", "L2 cache", "L3 cache") if k in ls},
@@ -506,6 +510,7 @@ def _run(args: argparse.Namespace, tmp: Path, log: Callable[[str], None]) -> int
         f"{info['caches'].get('L3 cache', '?')} L3)"
     )
     print(title)
+    print(f"nlwfs: {cpu_summary()}")
     print(
         f"nlwfs {nlwfs.__version__}, numpy {np.__version__}, torch {torch.__version__}; "
         f"{args.calls} timed calls per contender in {rounds} rounds of {args.block} "
@@ -581,7 +586,8 @@ def _run(args: argparse.Namespace, tmp: Path, log: Callable[[str], None]) -> int
             "reduced": {},
         }
         print(
-            f"{t} thread(s): nlwfs fp32 p50 {f32:.1f} us; numpy {npy:.1f} us (nlwfs "
+            f"{t} thread(s): nlwfs fp32 (kernel tier {info['kernel_tier']}) p50 {f32:.1f} us; "
+            f"numpy {npy:.1f} us (nlwfs "
             f"{npy / f32:.2f}x faster), torch.mv {tmv:.1f} us ({tmv / f32:.2f}x)"
         )
         for p in ("int16", "int8"):

@@ -57,6 +57,7 @@ import time  # noqa: E402
 
 import nlwfs  # noqa: E402
 import numpy as np  # noqa: E402
+from nlwfs.cpu import cpu_summary  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -371,14 +372,14 @@ def main() -> None:
     batch = json.loads(proc.stdout.strip().splitlines()[-1])
 
     # -- report ---------------------------------------------------------------------------------
+    cpu = nlwfs.cpu_features()
     print(
         f"g-ODWFS: nlwfs {nlwfs.__version__} vs hcipy {hcipy.__version__} (numpy {np.__version__})"
     )
     print(
         f"paper sensor: N={cfg.pupil_pixels}, n_out={cfg.output_pixels}, "
         f"hw={cfg.filter_halfwidth_lod:g}, q={cfg.focal_sampling:g}, beta={cfg.beta:.4g}, "
-        f"{sim.num_actuators} actuators; {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cpus"
+        f"{sim.num_actuators} actuators; {os.cpu_count()} cpus, {cpu_summary()}"
     )
     turb_txt = ", ".join(f"{x:.2f}" for x in turb_rms) if len(turb_rms) else "-"
     print(
@@ -406,7 +407,8 @@ def main() -> None:
         ("nlwfs measure_phase + photon noise, 1 thread", t_nl_noise),
         (f"nlwfs measure_batch({batch['batch']}), {batch['threads']} threads", t_batch),
     ]
-    print(f"{'time per frame (median)':<{w}} {'ms':>10} {'speed-up':>10}")
+    t_head = f"time per frame (median), nlwfs tier {cpu['tier']}"
+    print(f"{t_head:<{w}} {'ms':>10} {'speed-up':>10}")
     for name, t in timing_rows:
         print(f"{name:<{w}} {1e3 * t:>10.3f} {t_hc / t:>10.1f}")
     print(f"{'':<{w}} ({batch['frames_per_s']:.0f} frames/s in the batch)")
@@ -424,6 +426,8 @@ def main() -> None:
                 "cpus": os.cpu_count(),
                 "platform": platform.platform(),
                 "processor": platform.processor(),
+                "cpu_features": cpu,
+                "kernel_tier": cpu["tier"],
             },
             "config": json.loads(cfg.core_json()),
             "frames": {

@@ -61,8 +61,8 @@ fn main() -> nlwfs_core::Result<()> {
     let sim = Simulator::new(&cfg)?;
     let (n, na) = (sim.pupil_pixels(), sim.num_actuators());
 
-    // Sensor: DM shapes, then von Karman screens; noiseless and with noise.
-    let mut h = Fnv::new();
+    // Phase screens, then the sensor on DM shapes and on the screens, noiseless and with noise.
+    let (mut hp, mut h0, mut h1) = (Fnv::new(), Fnv::new(), Fnv::new());
     let mut ws = sim.workspace();
     let mut map = vec![0f32; sim.map_len()];
     let mut phase = vec![0f32; n * n];
@@ -78,12 +78,15 @@ fn main() -> nlwfs_core::Result<()> {
             atm.phase_into(&mut phase)?;
             atm.step(0.01)?;
         }
+        hp.f32s(&phase);
         sim.measure_phase_into(&phase, None, None, &mut ws, &mut map)?;
-        h.f32s(&map);
+        h0.f32s(&map);
         sim.measure_phase_into(&phase, Some(1e5), Some(&mut rng), &mut ws, &mut map)?;
-        h.f32s(&map);
+        h1.f32s(&map);
     }
-    println!("sensor {:016x}", h.0);
+    println!("phase_dm_atmosphere {:016x}", hp.0);
+    println!("sensor_noiseless {:016x}", h0.0);
+    println!("sensor_photon_noise {:016x}", h1.0);
 
     // Calibration.
     let mvm = Mvm::with_alpha(simulator_interaction_matrix(&sim, 0.3)?, 0.2)?;
@@ -124,13 +127,12 @@ fn main() -> nlwfs_core::Result<()> {
 
     // Real-time reconstructors on the 32 px images (random calibrated CNN weights).
     let no = sim.output_pixels();
-    let n_meas = sim.num_measurements();
     let bytes = random_model_bytes_calibrated(no, na, 1, CnnMode::CnnMvm, "digest", 2)?;
     let model = Arc::new(CnnModel::from_bytes(&bytes, "digest", None)?);
     let weights = MvmWeights {
         r: Arc::new(r),
         n_act: na,
-        n_meas,
+        n_meas: sim.num_measurements(),
         precision: Precision::I16,
         factored: Some(factored),
     };
@@ -139,9 +141,7 @@ fn main() -> nlwfs_core::Result<()> {
         atm.phase_into(&mut phase)?;
         atm.step(0.02 * (k + 1) as f64)?;
         sim.measure_phase_into(&phase, None, None, &mut ws, &mut map)?;
-        let mut v = vec![0f32; n_meas];
-        sim.map_to_vector(&map, &mut v)?;
-        maps.push(v);
+        maps.push(map.clone());
     }
     let mut out = vec![0f32; na];
     for (name, precision, threads) in [

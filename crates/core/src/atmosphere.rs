@@ -44,8 +44,8 @@
 //! neighbouring columns (no transposes): 130-140 ms at `N = 256` on one core
 //! (`--example atm_create`, 2-core Sapphire Rapids VM, 2026-12-13; 320-450 ms before, with a
 //! per-mode `powf` and ziggurat normals); `step` + `phase_into` cost about 16 multiply-adds per pupil
-//! pixel, allocate nothing, and take about 60 us at `N = 256` on one core (AVX2/FMA kernel
-//! chosen at run time, portable fallback otherwise); hcipy takes 18 ms.
+//! pixel, allocate nothing, and take about 60 us at `N = 256` on one core (AVX-512 or AVX2 + FMA
+//! kernel chosen at run time, portable fallback otherwise, all bit-identical); hcipy takes 18 ms.
 //!
 //! Why not an extruded infinite screen (Assemat et al. 2006, hcipy's
 //! `InfiniteAtmosphericLayer`)? It needs a new conditional-Gaussian row or column at each pixel
@@ -78,8 +78,9 @@
 //! Memory per layer: `(M + 514) M + 864^2` floats (24 MB at `N = 256`), plus `8 M^2` bytes
 //! (34 MB) while creating it. `N` is limited to `M = 8 N <= 8192` ([`MAX_FINE_SAMPLES`]).
 //! Screens are a deterministic function of the seed (`ChaCha8`, one stream per layer and scale):
-//! bit-identical on a given machine. Across CPUs the last bits may differ, as the FFT library
-//! and the sampling kernel (FMA or not) pick their SIMD code path at run time.
+//! bit-identical on a given machine, and the same at every kernel tier (`NLWFS_ISA`: the
+//! sampling kernel uses fused multiply-adds on all of them). Across CPUs the last bits may
+//! differ, as the FFT library (rustfft) picks its own SIMD code path at run time.
 
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
@@ -513,7 +514,7 @@ impl Layer {
                 return;
             }
         }
-        self.render_impl::<false>(t_s, x_first, y_first, nx, ny, out, add);
+        self.render_impl(t_s, x_first, y_first, nx, ny, out, add);
     }
 
     /// [`Layer::render_impl`] compiled for AVX2 and FMA (8-wide vectors, fused multiply-adds).
@@ -532,7 +533,7 @@ impl Layer {
         out: &mut [f32],
         add: bool,
     ) {
-        self.render_impl::<true>(t_s, x_first, y_first, nx, ny, out, add);
+        self.render_impl(t_s, x_first, y_first, nx, ny, out, add);
     }
 
     /// [`Layer::render_impl`] compiled for AVX-512 (16-wide vectors, fused multiply-adds): the
@@ -552,14 +553,13 @@ impl Layer {
         out: &mut [f32],
         add: bool,
     ) {
-        self.render_impl::<true>(t_s, x_first, y_first, nx, ny, out, add);
+        self.render_impl(t_s, x_first, y_first, nx, ny, out, add);
     }
 
-    /// The sampling kernel. `FMA` selects fused multiply-adds (only where the CPU has them:
-    /// emulated they are slow); either way the result is a deterministic function of the
-    /// inputs on a given machine, and every output pixel goes through the same operations.
+    /// The sampling kernel: every output pixel goes through the same fused multiply-adds, in
+    /// the same order, on every tier (bit-identical variants).
     #[inline(always)]
-    fn render_impl<const FMA: bool>(
+    fn render_impl(
         &self,
         t_s: f64,
         x_first: f64,
@@ -638,13 +638,13 @@ impl Layer {
                         let col0 = (cell - 1).rem_euclid(nc) as usize;
                         let cv: [f32; 4] = std::array::from_fn(|b| c.at(crow, wrap(col0 + b, c.n)));
                         for kk in k..k_end {
-                            hrow[kk] = madd::<FMA>(
+                            hrow[kk] = madd(
                                 cv[3],
                                 wxc[3][kk],
-                                madd::<FMA>(
+                                madd(
                                     cv[2],
                                     wxc[2][kk],
-                                    madd::<FMA>(cv[1], wxc[1][kk], cv[0] * wxc[0][kk]),
+                                    madd(cv[1], wxc[1][kk], cv[0] * wxc[0][kk]),
                                 ),
                             );
                         }
@@ -665,11 +665,7 @@ impl Layer {
                         .zip(rows[1].iter().zip(rows[2]))
                         .zip(rows[3])
                     {
-                        *t = madd::<FMA>(
-                            wy[3],
-                            r3,
-                            madd::<FMA>(wy[2], r2, madd::<FMA>(wy[1], r1, wy[0] * r0)),
-                        );
+                        *t = madd(wy[3], r3, madd(wy[2], r2, madd(wy[1], r1, wy[0] * r0)));
                     }
                     // Coarse: this row's vertical weights on 4 of the sampled coarse rows.
                     let (cell_y, v) = split(gyc0 + j as f64 * step_c);
@@ -683,15 +679,15 @@ impl Layer {
                     let o = &mut out[j * nx + i0..j * nx + i0 + cw];
                     let value = |k: usize| {
                         let t = &tbuf[q * k..q * k + 4];
-                        let fine = madd::<FMA>(
+                        let fine = madd(
                             wx[3],
                             t[3],
-                            madd::<FMA>(wx[2], t[2], madd::<FMA>(wx[1], t[1], wx[0] * t[0])),
+                            madd(wx[2], t[2], madd(wx[1], t[1], wx[0] * t[0])),
                         );
-                        let coarse = madd::<FMA>(
+                        let coarse = madd(
                             wyc[3],
                             h3[k],
-                            madd::<FMA>(wyc[2], h2[k], madd::<FMA>(wyc[1], h1[k], wyc[0] * h0[k])),
+                            madd(wyc[2], h2[k], madd(wyc[1], h1[k], wyc[0] * h0[k])),
                         );
                         fine + coarse
                     };
@@ -712,14 +708,12 @@ impl Layer {
     }
 }
 
-/// `a * b + c`, fused (one rounding) when `FMA`.
+/// `a * b + c`, fused (one rounding) on every tier: one instruction with FMA, a libm call in
+/// the portable variant on x86-64 (the forced portable tier), so that every tier gives the
+/// same bits.
 #[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA {
-        a.mul_add(b, c)
-    } else {
-        a * b + c
-    }
+fn madd(a: f32, b: f32, c: f32) -> f32 {
+    a.mul_add(b, c)
 }
 
 /// Frozen-flow von Karman turbulence sampled on the pupil grid.
@@ -1372,20 +1366,16 @@ mod tests {
 
     #[test]
     fn atmosphere_portable_kernel_matches_simd_kernel() {
-        // The kernel without FMA (any CPU) agrees with the one `render` dispatches to.
+        // The portable kernel has the bits of the one `render` dispatches to, and both match
+        // the reference interpolation.
         let atm = Atmosphere::new(&windy(32, 9.0, 37.0), 21).unwrap();
         let layer = &atm.layers()[0];
         for (t, x0, y0, nx, ny) in [(0.0, -4.0, -4.0, 32, 32), (1.234, 3.3, -17.1, 70, 9)] {
             let mut a = vec![0.0f32; nx * ny];
             let mut b = vec![0.0f32; nx * ny];
             layer.render(t, x0, y0, nx, ny, &mut a, false);
-            layer.render_impl::<false>(t, x0, y0, nx, ny, &mut b, false);
-            let diff = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0, f32::max);
-            assert!(diff < 1e-4, "{diff}");
+            layer.render_impl(t, x0, y0, nx, ny, &mut b, false);
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
             for (i, &v) in a.iter().enumerate() {
                 let (px, py) = (
                     x0 + (i % nx) as f64 * atm.pixel_m(),

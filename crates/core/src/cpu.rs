@@ -61,17 +61,18 @@ impl Tier {
 
     /// The tier of a name (see [`Tier::name`]; case-insensitive, `vnni` for `avx512vnni`).
     pub fn parse(s: &str) -> Result<Tier> {
+        Tier::parse_reason(s).map_err(|r| Error::value(ENV_VAR, r))
+    }
+
+    fn parse_reason(s: &str) -> std::result::Result<Tier, String> {
         let t = s.trim().to_ascii_lowercase();
         Tier::ALL
             .into_iter()
             .find(|x| x.name() == t || (t == "vnni" && *x == Tier::Avx512Vnni))
             .ok_or_else(|| {
-                Error::value(
-                    ENV_VAR,
-                    format!(
-                        "{s:?} is not a kernel tier: use one of portable, avx2, avx512, \
-                         avx512vnni, amx"
-                    ),
+                format!(
+                    "{s:?} is not a kernel tier: use one of portable, avx2, avx512, avx512vnni, \
+                     amx"
                 )
             })
     }
@@ -187,10 +188,10 @@ fn select() -> std::result::Result<Selection, String> {
     let best = features.best_tier();
     let requested = match std::env::var(ENV_VAR) {
         Ok(v) if v.trim().is_empty() => None,
-        Ok(v) => Some(Tier::parse(&v).map_err(|e| e.to_string())?),
+        Ok(v) => Some(Tier::parse_reason(&v)?),
         Err(std::env::VarError::NotPresent) => None,
         Err(std::env::VarError::NotUnicode(v)) => {
-            return Err(Error::value(ENV_VAR, format!("{v:?} is not a kernel tier")).to_string())
+            return Err(format!("{v:?} is not a kernel tier"))
         }
     };
     let tier = requested.map_or(best, |r| r.min(best));

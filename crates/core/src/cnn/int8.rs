@@ -578,7 +578,7 @@ impl CnnInt8Forward {
             Tier::Avx512Vnni => unsafe { self.layers_vnni(runner) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            Tier::Avx2 => unsafe { self.layers_avx2() },
+            Tier::Avx2 => unsafe { self.layers_avx2(runner) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above (AMX usable, with AVX-512 VNNI).
             Tier::Amx => unsafe { self.layers_amx(runner) },
@@ -687,16 +687,21 @@ impl CnnInt8Forward {
         }
     }
 
-    /// conv3 (`layer` 2), conv4 (3) or conv5 (4) on the VNNI or AMX path: in blocks of
+    /// conv3 (`layer` 2), conv4 (3) or conv5 (4) on the AVX2, VNNI or AMX path: in blocks of
     /// [`CONV_BLOCK_ROWS`] output rows through `runner`, or without one as a single block of
     /// every row. A block runs on AMX tiles if the ISA has them and the one AMX scratch is free
-    /// (whichever thread takes it first), else with VNNI: the same bytes either way.
+    /// (whichever thread takes it first), else with VNNI (AVX2 on the AVX2 path): the same
+    /// bytes either way.
     #[cfg(target_arch = "x86_64")]
     fn conv_shared(&mut self, layer: usize, runner: Option<&dyn BlockRunner>) {
         use super::int8_amx::conv_amx_rows;
-        use super::int8_x86::conv_vnni_rows;
+        use super::int8_x86::{conv_avx2_rows, conv_vnni_rows};
         use std::sync::atomic::{AtomicBool, Ordering};
-        debug_assert!(matches!(self.isa, Tier::Avx512Vnni | Tier::Amx));
+        debug_assert!(matches!(
+            self.isa,
+            Tier::Avx2 | Tier::Avx512Vnni | Tier::Amx
+        ));
+        let use_avx2 = self.isa == Tier::Avx2;
         let n = self.n;
         let h = feature_size(n);
         let (np, hp, s32) = (n + 2, h + 2, CHANNELS);
@@ -729,6 +734,9 @@ impl CnnInt8Forward {
                     conv_amx_rows(inp, row_bytes, step, stride, q, o, h, rows, sc);
                 }
                 amx_free.store(true, Ordering::Release);
+            } else if use_avx2 {
+                // SAFETY: the ISA has AVX2; the rows as above.
+                unsafe { conv_avx2_rows::<G32>(inp, row_bytes, step, stride, q, o, h, rows) };
             } else {
                 // SAFETY: the ISA has AVX-512 VNNI; the rows as above.
                 unsafe { conv_vnni_rows::<G32>(inp, row_bytes, step, stride, q, o, h, rows) };
@@ -769,20 +777,19 @@ impl CnnInt8Forward {
     /// The CPU must support AVX2.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn layers_avx2(&mut self) {
+    unsafe fn layers_avx2(&mut self, runner: Option<&dyn BlockRunner>) {
         use super::int8_x86::conv_avx2 as conv;
         let n = self.n;
         let h = feature_size(n);
         let np = n + 2;
-        let hp = h + 2;
         let cc = &self.conv;
         let s2 = IN_CHANNELS;
         let s32 = CHANNELS;
         conv::<G1>(&self.x0, np * s2, s2, 1, &cc[0], &mut self.a, n);
         conv::<G32>(&self.a, np * s32, s32, 1, &cc[1], &mut self.b, n);
-        conv::<G32>(&self.b, np * s32, 2 * s32, 2, &cc[2], &mut self.c, h);
-        conv::<G32>(&self.c, hp * s32, s32, 1, &cc[3], &mut self.d, h);
-        conv::<G32>(&self.d, hp * s32, s32, 1, &cc[4], &mut self.c, h);
+        for layer in 2..5 {
+            self.conv_shared(layer, runner);
+        }
         head(
             &self.head_w,
             &self.head_bias,

@@ -189,7 +189,41 @@ pub(super) fn conv_avx2<const G: usize>(
     out: &mut [u8],
     ho: usize,
 ) {
-    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out.len(), ho);
+    // SAFETY: `out` is borrowed mutably for the call; all rows.
+    unsafe {
+        conv_avx2_rows::<G>(
+            inp,
+            row_bytes,
+            step,
+            stride,
+            q,
+            (out.as_mut_ptr(), out.len()),
+            ho,
+            0..ho,
+        )
+    }
+}
+
+/// [`conv_avx2`] for the output rows `rows` only, into the output buffer `out` (pointer and
+/// length), of which it writes only those rows' pixels.
+///
+/// # Safety
+/// `out` points to `out.1` writable bytes that no one else reads or writes in the rows `rows`
+/// during the call; `rows` lies within `0..ho`.
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn conv_avx2_rows<const G: usize>(
+    inp: &[u8],
+    row_bytes: usize,
+    step: usize,
+    stride: usize,
+    q: &QConv,
+    out: (*mut u8, usize),
+    ho: usize,
+    rows: std::ops::Range<usize>,
+) {
+    assert!(rows.start <= rows.end && rows.end <= ho);
+    check_conv_bounds::<G>(inp, row_bytes, step, stride, q, out.1, ho);
     assert!(
         q.w16.len() >= 3 * G * CHANNELS * 4,
         "int8 conv i16 weights missing"
@@ -204,7 +238,7 @@ pub(super) fn conv_avx2<const G: usize>(
     };
     let zero = _mm256_setzero_ps();
     let top = _mm256_set1_ps(255.0);
-    for y in 0..ho {
+    for y in rows {
         for x in 0..ho {
             let mut acc = [_mm256_setzero_si256(); 8];
             for ky in 0..3 {
@@ -247,7 +281,9 @@ pub(super) fn conv_avx2<const G: usize>(
                 }
             }
             let o = ((y + 1) * k.out_wp + x + 1) * CHANNELS;
-            for (d, &r) in out[o..o + CHANNELS].iter_mut().zip(&res) {
+            // SAFETY: `o + CHANNELS <= out.1` (`check_conv_bounds`); row `y` is ours.
+            let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(o), CHANNELS) };
+            for (d, &r) in dst.iter_mut().zip(&res) {
                 *d = r as u8;
             }
         }
