@@ -4,10 +4,9 @@ import os
 import subprocess
 import sys
 
+import nlwfs
 import numpy as np
 import pytest
-
-import nlwfs
 
 TIERS = ["portable", "avx2", "avx512", "avx512vnni", "amx"]
 
