@@ -75,6 +75,10 @@ def test_plans_cover_the_presets_and_the_paper_grid() -> None:
     q, paper = R.plan_for("quick"), R.plan_for("paper")
     assert paper.samples == 80_000 and paper.runs == 20 and paper.iterations == 1000
     assert paper.epochs == 100 and paper.lr_step == 20 and not paper.bf16
+    # bf16 autocast only where the CPU has bf16 units (emulated it is 10-20x slower than fp32).
+    from nlwfs.cpu import native_bf16
+
+    assert q.bf16 == native_bf16()
     # The quick run must fit the budget (<= ~30 min of compute on 2 cores).
     assert sum(q.estimate_s(cores=2).values()) < 30 * 60
     assert sum(paper.estimate_s(cores=2).values()) > 10 * sum(q.estimate_s(cores=2).values())

@@ -29,6 +29,21 @@ def _cpu_model() -> str:
     return name
 
 
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 in hardware (AVX-512-BF16 or AMX-BF16 in
+    ``/proc/cpuinfo``): where it does not (AMD Zen 3 and older, most AVX2-only CPUs), PyTorch
+    emulates bf16 autocast, 10-20x slower than fp32."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[1].split())
+            return bool(flags & {"avx512_bf16", "amx_bf16"})
+    return False
+
+
 def cpu_features() -> dict[str, object]:
     """What the CPU has and which kernel tier runs.
 

@@ -66,6 +66,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .config import Config
+from .cpu import native_bf16
 
 __all__ = [
     "PAPER_TABLE2",
@@ -281,7 +282,8 @@ PLANS: dict[str, Plan] = {
         description="CPU-sized (<= 45 min from an empty 2-core machine): the paper's telescope, "
         "wavelength and seeing with 16 actuators across, 20,000 samples (a quarter with "
         "turbulence beyond the DM's reach, see README), 12 epochs (lr halved every 4), loss "
-        "eps 0.1, bf16, 10 runs x 600 iterations, alpha scan over 6 factors x 3 runs",
+        f"eps 0.1, {'bf16' if native_bf16() else 'fp32'} (bf16 autocast only on CPUs with bf16 "
+        "units), 10 runs x 600 iterations, alpha scan over 6 factors x 3 runs",
         samples=20_000,
         # 16 actuators leave 3.2x the paper's fitting error; a CNN trained on DM shapes alone
         # misreads it and breaks the loop (README, "The quick preset").
@@ -289,7 +291,10 @@ PLANS: dict[str, Plan] = {
         epochs=12,
         lr_step=4,
         eps=0.1,
-        bf16=True,
+        # bf16 autocast halves the step time on CPUs with bf16 units (AMX, AVX-512-BF16) and is
+        # emulated, 10-20x slower than fp32, on the others (issue #20: 461 s for one epoch on a
+        # Zen 3).
+        bf16=native_bf16(),
         runs=10,
         iterations=600,
         alpha_factors=(1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0),
