@@ -51,7 +51,7 @@ def measure(tier: str, secs: float) -> dict[str, float]:
     s = run("mvm_factored", [], tier)
     out["calibration_s"] = float(re.search(r"calibrated in ([\d.]+) s", s).group(1))
     for line in s.splitlines():
-        m = re.match(r"^(.*?)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+e[-+]\d+)$", line)
+        m = re.match(r"^(.*?)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+e[-+]?\d+)$", line)
         if not m:
             continue
         name = m.group(1).strip()
@@ -108,6 +108,9 @@ def main() -> None:
             print(f"round {r + 1}/{a.rounds}: {t}", file=sys.stderr, flush=True)
             results[t].append(measure(t, a.recon_seconds))
     med = {t: {k: statistics.median(x[k] for x in v) for k in v[0]} for t, v in results.items()}
+    missing = [key for _, key in ROWS if any(key not in med[t] for t in tiers)]
+    if missing:
+        sys.exit(f"could not parse {missing} from the examples' output")
     w = max(len(name) for name, _ in ROWS)
     head = f"median of {a.rounds} rounds"
     print(f"\n{head:<{w}} " + " ".join(f"{t:>10}" for t in tiers))
