@@ -14,7 +14,8 @@
 //! - `recon_int8`: the int8 CNN + factored MVM reconstructor on 1 and 2 threads (random
 //!   calibrated weights);
 //! - `recon_fp32_cnn`: the fp32 CNN, reported but not compared (its portable tier has no fused
-//!   multiply-add, so it differs from the vector tiers by rounding).
+//!   multiply-add, so it differs from the vector tiers by rounding, and its AVX2 and AVX-512
+//!   kernels promise agreement to rounding only).
 use nlwfs_core::atmosphere::Atmosphere;
 use nlwfs_core::closed_loop::{LoopRunner, Reconstructor};
 use nlwfs_core::cnn::{random_model_bytes_calibrated, CnnMode, CnnModel};

@@ -7,7 +7,7 @@
 //! runs the highest of them at or below [`tier`] ([`Component::tier`]). The variants of a kernel
 //! compute the same operations in the same order, so every tier gives the same bits (tested per
 //! kernel, and end to end by `examples/tier_digest.rs` in CI) except the fp32 CNN, whose
-//! portable tier has no fused multiply-add.
+//! portable tier has no fused multiply-add and whose vector tiers agree to rounding.
 //!
 //! The CPU is read once per process (the first call); `NLWFS_ISA` is read at the same time, and
 //! an unknown value is an error then ([`selection`]; [`crate::Simulator::new`] and the other
