@@ -6,6 +6,7 @@ use nlwfs_core::SimConfig;
 use std::hint::black_box;
 
 fn bench(c: &mut Criterion) {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let cfg = SimConfig {
         wind_ms: 10.0,
         wind_direction_deg: 30.0,

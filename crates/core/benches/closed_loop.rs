@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 const FIXED: usize = 20;
 
 fn bench(c: &mut Criterion) {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let base = SimConfig {
         r0_m: 0.1,
         wind_ms: 5.0,

@@ -30,6 +30,7 @@ mod imp {
     }
 
     pub fn bench_cnn(c: &mut Criterion) {
+        eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
         let mut summary = Vec::new();
         for (label, n, m) in [("quick_n32_m216", 32, 216), ("paper_n64_m848", 64, 848)] {
             let bytes = random_model_bytes_calibrated(n, m, 1, CnnMode::Cnn, "bench", 4)

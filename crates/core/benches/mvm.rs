@@ -62,6 +62,7 @@ mod imp {
     }
 
     pub fn bench_mvm(c: &mut Criterion) {
+        eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
         let (r, s) = data();
         let mut out = vec![0.0f32; N_ACT];
         let mut g = c.benchmark_group("mvm_848x6456");

@@ -20,6 +20,7 @@ fn pupil_frame() -> Vec<f32> {
 }
 
 fn bench(c: &mut Criterion) {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let frame = pupil_frame();
     let mut g = c.benchmark_group("photon_noise");
     for photons in [1e4f32, 1e6, 1e8] {

@@ -51,6 +51,7 @@ fn paper_factored() -> Arc<FactoredMvm> {
 }
 
 fn bench(c: &mut Criterion) {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let mut summary = Vec::new();
     let factored = paper_factored();
     for (label, n, m) in [("quick", 32usize, 216usize), ("paper", 64, 848)] {

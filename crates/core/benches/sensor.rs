@@ -5,6 +5,7 @@ use nlwfs_core::{SimConfig, Simulator};
 use std::hint::black_box;
 
 fn bench(c: &mut Criterion) {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     for (name, cfg) in [
         ("paper", SimConfig::default()),
         (

@@ -7,6 +7,7 @@ use nlwfs_core::cnn::{
 use std::time::Instant;
 
 fn main() {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let args: Vec<String> = std::env::args().collect();
     let isa = match args.get(1).map(String::as_str) {
         Some("vnni") => Tier::Avx512Vnni,

@@ -17,6 +17,7 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn main() {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let iters: usize = std::env::args()
         .nth(1)
         .map(|s| s.parse().unwrap())

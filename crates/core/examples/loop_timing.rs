@@ -10,6 +10,7 @@ use nlwfs_core::{SimConfig, Simulator};
 use std::time::Instant;
 
 fn main() {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let reps: usize = std::env::args()
         .nth(1)
         .and_then(|a| a.parse().ok())

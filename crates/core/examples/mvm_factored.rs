@@ -11,6 +11,7 @@ use nlwfs_core::{SimConfig, Simulator};
 use std::time::Instant;
 
 fn main() {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let cfg = SimConfig::default();
     let sim = Simulator::new(&cfg).expect("simulator");
     let t0 = Instant::now();

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 fn main() {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let args: Vec<String> = std::env::args().collect();
     let threads: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(2);
     let secs: f64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5.0);

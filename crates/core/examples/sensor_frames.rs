@@ -2,6 +2,7 @@
 //! images), one thread: `cargo run --release --example sensor_frames -- 2000`.
 use nlwfs_core::{SimConfig, Simulator};
 fn main() {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let n: usize = std::env::args()
         .nth(1)
         .and_then(|a| a.parse().ok())

@@ -24,6 +24,7 @@ fn time<F: FnMut()>(mut f: F) -> f64 {
 }
 
 fn main() {
+    eprintln!("nlwfs-core {}", nlwfs_core::cpu::summary());
     let cfg = SimConfig::default();
     let sim = Simulator::new(&cfg).unwrap();
     let mut ws = sim.workspace();

@@ -329,6 +329,21 @@ pub const COMPONENTS: &[Component] = &[
     },
 ];
 
+/// One line for benchmark output: the tier that runs, the CPU's best and `NLWFS_ISA` if set
+/// (or the error an unknown `NLWFS_ISA` gives).
+pub fn summary() -> String {
+    match selection() {
+        Ok(s) => match s.requested {
+            Some(r) => format!(
+                "kernel tier {} (CPU best {}, {ENV_VAR}={})",
+                s.tier, s.best, r
+            ),
+            None => format!("kernel tier {} (CPU best {})", s.tier, s.best),
+        },
+        Err(e) => e.to_string(),
+    }
+}
+
 /// Every component with the tier it runs now.
 pub fn components() -> Vec<(&'static str, Tier)> {
     COMPONENTS.iter().map(|c| (c.name, c.tier())).collect()
