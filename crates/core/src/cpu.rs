@@ -128,7 +128,9 @@ pub struct CpuFeatures {
 }
 
 impl CpuFeatures {
-    fn detect() -> CpuFeatures {
+    /// The CPU's features; `ask_amx`: request the AMX tile permission (once per process) if
+    /// the CPU and OS support AMX (else `amx_permitted` stays false).
+    fn detect(ask_amx: bool) -> CpuFeatures {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::is_x86_feature_detected as has;
@@ -144,11 +146,14 @@ impl CpuFeatures {
                 avx_vnni: has!("avxvnni"),
                 amx_tile: amx,
                 amx_int8: amx,
-                amx_permitted: amx && amx::request_permission(),
+                amx_permitted: amx && ask_amx && amx::request_permission(),
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        CpuFeatures::default()
+        {
+            let _ = ask_amx;
+            CpuFeatures::default()
+        }
     }
 
     /// The highest tier these features support.
@@ -184,8 +189,6 @@ pub struct Selection {
 static SELECTION: OnceLock<std::result::Result<Selection, String>> = OnceLock::new();
 
 fn select() -> std::result::Result<Selection, String> {
-    let features = CpuFeatures::detect();
-    let best = features.best_tier();
     let requested = match std::env::var(ENV_VAR) {
         Ok(v) if v.trim().is_empty() => None,
         Ok(v) => Some(Tier::parse_reason(&v)?),
@@ -194,6 +197,9 @@ fn select() -> std::result::Result<Selection, String> {
             return Err(format!("{v:?} is not a kernel tier"))
         }
     };
+    // The AMX tile permission is asked for only where the AMX tier may run.
+    let features = CpuFeatures::detect(requested.is_none_or(|r| r >= Tier::Amx));
+    let best = features.best_tier();
     let tier = requested.map_or(best, |r| r.min(best));
     Ok(Selection {
         features,
