@@ -251,6 +251,10 @@ pub struct Component {
 }
 
 impl Component {
+    const fn new(name: &'static str, tiers: &'static [Tier]) -> Self {
+        Component { name, tiers }
+    }
+
     /// The variant this component runs at the tier cap `cap`: the highest of its tiers at or
     /// below `cap`.
     pub fn tier_at(&self, cap: Tier) -> Tier {
@@ -289,50 +293,17 @@ pub const CNN_INT8_TIERS: &[Tier] = &[P, A2, VN, AMX];
 
 /// Every kernel family and its tiers.
 pub const COMPONENTS: &[Component] = &[
-    Component {
-        name: "sensor (exp(i phase), row strips, glue loops)",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "strip FFT",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "deformable mirror",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "atmosphere render",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "photon noise",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "Strehl and RMS",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "MVM fp32 / int16",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "MVM int8",
-        tiers: VNNI_TIERS,
-    },
-    Component {
-        name: "MVM factored (A^T s, G^-1)",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "CNN fp32",
-        tiers: FLOAT_TIERS,
-    },
-    Component {
-        name: "CNN int8",
-        tiers: CNN_INT8_TIERS,
-    },
+    Component::new("sensor (exp(i phase), row strips, glue loops)", FLOAT_TIERS),
+    Component::new("strip FFT", FLOAT_TIERS),
+    Component::new("deformable mirror", FLOAT_TIERS),
+    Component::new("atmosphere render", FLOAT_TIERS),
+    Component::new("photon noise", FLOAT_TIERS),
+    Component::new("Strehl and RMS", FLOAT_TIERS),
+    Component::new("MVM fp32 / int16", FLOAT_TIERS),
+    Component::new("MVM int8", VNNI_TIERS),
+    Component::new("MVM factored (A^T s, G^-1)", FLOAT_TIERS),
+    Component::new("CNN fp32", FLOAT_TIERS),
+    Component::new("CNN int8", CNN_INT8_TIERS),
 ];
 
 /// One line for benchmark output: the tier that runs, the CPU's best and `NLWFS_ISA` if set

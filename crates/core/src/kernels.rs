@@ -83,6 +83,35 @@ pub fn sincos(x: f32) -> (f32, f32) {
     (sin, cos)
 }
 
+/// The range reduction and the two minimax polynomials of [`sincos`] on one vector type, given
+/// its splat, fused multiply-add, fused negated multiply-add, subtract and multiply: `(t, s, c)`,
+/// `t` the `1.5 * 2^23` sum whose low mantissa bits hold the quadrant, `s` and `c` the sine and
+/// cosine of the reduced argument (the same operations in the same order as [`sincos`]).
+#[cfg(target_arch = "x86_64")]
+macro_rules! sincos_polynomials {
+    ($x:expr, $k:ident, $fma:ident, $fnma:ident, $sub:ident, $mul:ident) => {{
+        const MAGIC: f32 = 12_582_912.0;
+        let x = $x;
+        let t = $fma(x, $k(FRAC_2_PI), $k(MAGIC));
+        let n = $sub(t, $k(MAGIC));
+        let r = $fnma(n, $k(DP3), $fnma(n, $k(DP2), $fnma(n, $k(DP1), x)));
+        let z = $mul(r, r);
+        let ps = $fma(
+            z,
+            $fma(z, $k(-1.951_529_6e-4), $k(8.332_161e-3)),
+            $k(-1.666_665_5e-1),
+        );
+        let s = $fma($mul(r, z), ps, r);
+        let pc = $fma(
+            z,
+            $fma(z, $k(2.443_315_7e-5), $k(-1.388_731_6e-3)),
+            $k(4.166_664_6e-2),
+        );
+        let c = $fma($mul(z, z), pc, $fma($k(-0.5), z, $k(1.0)));
+        (t, s, c)
+    }};
+}
+
 /// [`sincos`] of 16 lanes, the same operations in the same order (bit-identical results).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
@@ -91,31 +120,15 @@ pub(crate) fn sincos_avx512(
     x: std::arch::x86_64::__m512,
 ) -> (std::arch::x86_64::__m512, std::arch::x86_64::__m512) {
     use std::arch::x86_64::*;
-    const MAGIC: f32 = 12_582_912.0;
-    let k = _mm512_set1_ps;
-    let (fma, fnma, sub, mul) = (
+    let (t, s, c) = sincos_polynomials!(
+        x,
+        _mm512_set1_ps,
         _mm512_fmadd_ps,
         _mm512_fnmadd_ps,
         _mm512_sub_ps,
-        _mm512_mul_ps,
+        _mm512_mul_ps
     );
-    let t = fma(x, k(FRAC_2_PI), k(MAGIC));
-    let n = sub(t, k(MAGIC));
     let q = _mm512_castps_si512(t);
-    let r = fnma(n, k(DP3), fnma(n, k(DP2), fnma(n, k(DP1), x)));
-    let z = mul(r, r);
-    let ps = fma(
-        z,
-        fma(z, k(-1.951_529_6e-4), k(8.332_161e-3)),
-        k(-1.666_665_5e-1),
-    );
-    let s = fma(mul(r, z), ps, r);
-    let pc = fma(
-        z,
-        fma(z, k(2.443_315_7e-5), k(-1.388_731_6e-3)),
-        k(4.166_664_6e-2),
-    );
-    let c = fma(mul(z, z), pc, fma(k(-0.5), z, k(1.0)));
     let one = _mm512_set1_epi32(1);
     let two = _mm512_set1_epi32(2);
     let swap = _mm512_test_epi32_mask(q, one);
@@ -137,31 +150,15 @@ pub(crate) fn sincos_avx2(
     x: std::arch::x86_64::__m256,
 ) -> (std::arch::x86_64::__m256, std::arch::x86_64::__m256) {
     use std::arch::x86_64::*;
-    const MAGIC: f32 = 12_582_912.0;
-    let k = _mm256_set1_ps;
-    let (fma, fnma, sub, mul) = (
+    let (t, s, c) = sincos_polynomials!(
+        x,
+        _mm256_set1_ps,
         _mm256_fmadd_ps,
         _mm256_fnmadd_ps,
         _mm256_sub_ps,
-        _mm256_mul_ps,
+        _mm256_mul_ps
     );
-    let t = fma(x, k(FRAC_2_PI), k(MAGIC));
-    let n = sub(t, k(MAGIC));
     let q = _mm256_castps_si256(t);
-    let r = fnma(n, k(DP3), fnma(n, k(DP2), fnma(n, k(DP1), x)));
-    let z = mul(r, r);
-    let ps = fma(
-        z,
-        fma(z, k(-1.951_529_6e-4), k(8.332_161e-3)),
-        k(-1.666_665_5e-1),
-    );
-    let s = fma(mul(r, z), ps, r);
-    let pc = fma(
-        z,
-        fma(z, k(2.443_315_7e-5), k(-1.388_731_6e-3)),
-        k(4.166_664_6e-2),
-    );
-    let c = fma(mul(z, z), pc, fma(k(-0.5), z, k(1.0)));
     let one = _mm256_set1_epi32(1);
     let two = _mm256_set1_epi32(2);
     let swap = _mm256_castsi256_ps(_mm256_cmpeq_epi32(_mm256_and_si256(q, one), one));
