@@ -291,9 +291,10 @@ PLANS: dict[str, Plan] = {
         epochs=12,
         lr_step=4,
         eps=0.1,
-        # bf16 autocast halves the step time on CPUs with bf16 units (AMX, AVX-512-BF16) and is
-        # emulated, 10-20x slower than fp32, on the others (issue #20: 461 s for one epoch on a
-        # Zen 3).
+        # bf16 autocast only on CPUs with bf16 units (AMX, AVX-512-BF16; the step cost above
+        # was measured in bf16 on AMX); elsewhere PyTorch emulates it: 1,430 against 127 ms per
+        # step in fp32 on an AMD Zen 3 (`python -m nlwfs_train.bench --preset quick --threads 2
+        # --batches 10`, 2026-12-22).
         bf16=native_bf16(),
         runs=10,
         iterations=600,
