@@ -50,7 +50,7 @@ def bench(
     cp = np.mean(c**2, axis=1).astype(np.float32)
     model = ReconstructorCNN(n, modes, seed=seed)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    cfg = TrainConfig(bf16=bf16)
+    cfg = TrainConfig(precision="bf16" if bf16 else "fp32", device="cpu")
 
     def batch(k: int, size: int) -> Batch:
         i = (k * size) % (pool - size + 1)

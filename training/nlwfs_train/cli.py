@@ -2,11 +2,15 @@
 
 Example::
 
-    nlwfs train --data data/quick.zarr --mode cnn+mvm --mvm mvm.safetensors --out models/ --bf16
+    nlwfs train --data data/quick.zarr --mode cnn+mvm --mvm mvm.safetensors --out models/
 
-writes ``models/cnn_mvm.{ckpt.pt,history.json,curves.png,safetensors,onnx}``. A killed run
+trains on a CUDA GPU when there is one (``--device``), in bf16 where the hardware has it
+(``--precision auto``), and writes ``models/cnn_mvm.{ckpt.pt,history.json,curves.png,safetensors,onnx}``. A killed run
 continues with ``--resume``. Exit status: 0 done, 2 bad input, 3 NaN/inf loss (the last good
 checkpoint is kept), 130 interrupted.
+
+Several GPUs or nodes: ``torchrun --nproc_per_node N -m nlwfs_train ...`` (DistributedDataParallel;
+``--batch-size`` is the global batch, split across the processes).
 
 This module imports torch only inside ``main`` so that ``--help`` and the nlwfs CLI stay fast.
 """
@@ -66,7 +70,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--l1", type=float, default=1e-6, help="L1 strength on fc weights (1e-6)")
     p.add_argument("--eps", type=float, default=0.01, help="loss epsilon (0.01)")
     p.add_argument("--seed", type=int, default=0, help="init and shuffling seed (0)")
-    p.add_argument("--bf16", action="store_true", help="bf16 autocast for training (AMX CPUs)")
+    p.add_argument(
+        "--device",
+        default="auto",
+        help="auto | cpu | cuda | cuda:N (default auto: CUDA when torch sees a GPU, else CPU; "
+        "under torchrun cuda means cuda:LOCAL_RANK)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16", "fp16"),
+        help="training autocast (default auto: bf16 on CUDA and on CPUs with bf16 units, AMX / "
+        "AVX-512-BF16; fp32 elsewhere; fp16 with a gradient scaler, CUDA only)",
+    )
+    p.add_argument("--bf16", action="store_true", help="same as --precision bf16")
+    p.add_argument(
+        "--in-memory",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="read the split once into memory, on the GPU when it fits (default auto: when it "
+        "fits in half the free memory; off: stream blocks from the store every epoch)",
+    )
+    p.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the model (falls back to eager where compiling fails)",
+    )
     p.add_argument(
         "--head-batchnorm",
         action="store_true",
@@ -109,7 +137,10 @@ def _run(args: argparse.Namespace) -> int:
         l1=args.l1,
         eps=args.eps,
         seed=args.seed,
-        bf16=args.bf16,
+        precision=_precision(args),
+        device=args.device,
+        in_memory=args.in_memory,
+        compile=args.compile,
         head_batchnorm=args.head_batchnorm,
         threads=args.threads,
         progress=not args.no_progress,
@@ -140,6 +171,12 @@ def _run(args: argparse.Namespace) -> int:
         f"{res.elapsed_s / 60:.1f} min; model {paths.model}"
     )
     return 0
+
+
+def _precision(args: argparse.Namespace) -> str:
+    if args.bf16 and args.precision not in (None, "bf16"):
+        raise ValueError(f"--bf16 contradicts --precision {args.precision}")
+    return "bf16" if args.bf16 else (args.precision or "auto")
 
 
 def _passive_openmp() -> None:

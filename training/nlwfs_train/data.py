@@ -11,6 +11,13 @@ preset: 16,000 x 8 KiB = 125 MiB) an epoch is a full random permutation; otherwi
 permutes the order of the blocks and the samples inside each block, and the next block is read in a
 background thread while the current one trains. Memory stays at about three blocks. Orders come
 from ``numpy.random.default_rng([seed, epoch])`` only, so a resumed epoch sees the same batches.
+The ``cnn+mvm`` targets ``c - R s`` are computed once per sample and cached (``N x M`` float32).
+
+``ResidentData`` is the fast path the training loop takes when the split fits: every training
+and validation sample read from the store once (in blocks) into memory, on the GPU when training
+on one and it fits there, with the targets and ``<c^2>`` computed once at load; an epoch is then
+one global permutation (the same one the single-block stream gives) and batches are gathered
+where the data lives.
 """
 
 from __future__ import annotations
@@ -27,7 +34,16 @@ import numpy as np
 
 from .mvm import MvmMatrix, check_config_hash
 
-__all__ = ["MODES", "Batch", "TrainingData", "open_dataset"]
+__all__ = [
+    "MODES",
+    "Batch",
+    "ResidentData",
+    "TensorBatch",
+    "TrainingData",
+    "available_memory",
+    "epoch_permutation",
+    "open_dataset",
+]
 
 MODES = ("cnn", "cnn+mvm")
 DEFAULT_BLOCK_BYTES = 256 << 20
@@ -150,7 +166,15 @@ class TrainingData:
         elif mvm is not None:
             check_config_hash(self.config_hash, mvm)
 
+        # cnn+mvm targets computed once per sample (rows filled as they are first read).
+        self._target_cache: np.ndarray | None = None
+        self._target_known: np.ndarray | None = None
+        if self._r_map_t is not None:
+            self._target_cache = np.empty((self.num_samples, self.num_modes), np.float32)
+            self._target_known = np.zeros(self.num_samples, bool)
+
         sample_bytes = 2 * self.n * self.n * 4
+        self.sample_bytes = sample_bytes
         self.block_samples = max(1, int(block_bytes) // sample_bytes)
         t = self.train_indices
         self._blocks = [t[i : i + self.block_samples] for i in range(0, t.size, self.block_samples)]
@@ -180,18 +204,41 @@ class TrainingData:
         }
 
     # -- reading ------------------------------------------------------------------------------
-    def load(self, idx: np.ndarray) -> Batch:
-        """Inputs and targets of the sorted sample indices ``idx``."""
+    def read(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Measurements ``(B, 2, n, n)`` and coefficients ``(B, M)`` (float32) of the sorted
+        sample indices ``idx``, as stored."""
         x = _read(self.dataset.measurements, idx)
         c = _read(self.dataset.coefficients, idx)
         if x.shape[1:] != (2, self.n, self.n) or c.shape != (idx.size, self.num_modes):
             raise ValueError(f"dataset returned shapes {x.shape}, {c.shape} for {idx.size} rows")
+        return x, c
+
+    def targets(self, x: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """The training target of samples ``(x, c)``: ``c`` (cnn) or ``c - R s`` (cnn+mvm)."""
+        if self._r_map_t is None:
+            return c
+        return np.ascontiguousarray(c - x.reshape(x.shape[0], -1) @ self._r_map_t, np.float32)
+
+    def load(self, idx: np.ndarray) -> Batch:
+        """Inputs and targets of the sorted sample indices ``idx`` (cnn+mvm targets from the
+        cache where this sample was read before)."""
+        x, c = self.read(idx)
         c_power = np.mean(np.square(c, dtype=np.float64), axis=1).astype(np.float32)
-        if self._r_map_t is not None:
-            target = c - x.reshape(idx.size, -1) @ self._r_map_t
+        if self._target_cache is not None and self._target_known is not None:
+            if self._target_known[idx].all():
+                target = self._target_cache[idx]
+            else:
+                target = self.targets(x, c)
+                self._target_cache[idx] = target
+                self._target_known[idx] = True
         else:
             target = c
         return Batch(x, np.ascontiguousarray(target, dtype=np.float32), c_power)
+
+    def resident_bytes(self) -> int:
+        """Host bytes that :class:`ResidentData` needs for the training and validation split."""
+        rows = int(self.train_indices.size + self.val_indices.size)
+        return rows * (self.sample_bytes + 4 * self.num_modes + 4)
 
     def num_train_batches(self, batch_size: int) -> int:
         return -(-self.train_indices.size // batch_size)
@@ -199,9 +246,7 @@ class TrainingData:
     def train_batches(self, epoch: int, seed: int, batch_size: int) -> Iterator[Batch]:
         """The batches of one training epoch (every training sample once; full batches except
         possibly the last), deterministic in ``(seed, epoch)``."""
-        rng = np.random.default_rng([int(seed), int(epoch)])
-        order = rng.permutation(len(self._blocks))
-        perms = [rng.permutation(self._blocks[b].size) for b in order]
+        order, perms = _block_orders(len(self._blocks), [b.size for b in self._blocks], epoch, seed)
         carry: Batch | None = None
         with ThreadPoolExecutor(max_workers=1) as pool:
             fut = None
@@ -236,3 +281,145 @@ class TrainingData:
             for j in range(0, block.x.shape[0], batch_size):
                 k = j + batch_size
                 yield Batch(block.x[j:k], block.target[j:k], block.c_power[j:k])
+
+
+def _block_orders(
+    num_blocks: int, sizes: list[int], epoch: int, seed: int
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The block order and the permutation inside each block of one epoch."""
+    rng = np.random.default_rng([int(seed), int(epoch)])
+    order = rng.permutation(num_blocks)
+    return order, [rng.permutation(sizes[b]) for b in order]
+
+
+def epoch_permutation(num_train: int, epoch: int, seed: int) -> np.ndarray:
+    """The global sample order of one epoch over ``num_train`` training samples: the order the
+    single-block stream gives (``TrainingData.train_batches`` when one block holds the split)."""
+    return _block_orders(1, [int(num_train)], epoch, seed)[1][0]
+
+
+def available_memory() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` in bytes (None where it cannot be read)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+@dataclass
+class TensorBatch:
+    x: Any  # torch.Tensor (B, 2, n, n) float32 on the training device
+    target: Any  # torch.Tensor (B, M) float32
+    c_power: Any  # torch.Tensor (B,) float32
+    #: Rows of the global batch this is a share of (0: this batch is the whole of it).
+    global_size: int = 0
+
+    @property
+    def size(self) -> int:
+        return int(self.x.shape[0])
+
+
+class ResidentData:
+    """The training and validation split of a :class:`TrainingData` read once into memory.
+
+    ``place`` is where the tensors live: the training device (``cuda``: batches gathered on the
+    GPU, no host traffic per step) or the host (``cpu``; with a CUDA ``device`` each batch is
+    copied from pinned memory). Reads go through ``data.read`` in blocks of
+    ``data.block_samples``, so the store is never asked for more than one block at a time;
+    targets and ``<c^2>`` are computed per block as it arrives (on the GPU for a GPU place).
+    """
+
+    def __init__(self, data: TrainingData, device: Any, place: Any, progress: bool = False) -> None:
+        import torch
+
+        self.data = data
+        self.device = torch.device(device)
+        self.place = torch.device(place)
+        self.num_modes = data.num_modes
+        self.train = self._load(data.train_indices, progress)
+        self.val = self._load(data.val_indices, progress)
+
+    @property
+    def num_train(self) -> int:
+        return int(self.train[0].shape[0])
+
+    @property
+    def num_val(self) -> int:
+        return int(self.val[0].shape[0])
+
+    def _load(self, idx: np.ndarray, progress: bool) -> tuple[Any, Any, Any]:
+        import torch
+
+        d, n, m = self.data, self.data.n, self.data.num_modes
+        pin = self.place.type == "cpu" and self.device.type == "cuda"
+        x = torch.empty((idx.size, 2, n, n), dtype=torch.float32, device=self.place, pin_memory=pin)
+        t = torch.empty((idx.size, m), dtype=torch.float32, device=self.place, pin_memory=pin)
+        cp = torch.empty((idx.size,), dtype=torch.float32, device=self.place, pin_memory=pin)
+        r_t = None
+        if d._r_map_t is not None and self.place.type != "cpu":
+            r_t = torch.from_numpy(d._r_map_t).to(self.place)
+        step = d.block_samples
+        for i in range(0, idx.size, step):
+            xb, cb = d.read(idx[i : i + step])
+            rows = slice(i, i + xb.shape[0])
+            cpb = np.mean(np.square(cb, dtype=np.float64), axis=1).astype(np.float32)
+            cp[rows] = torch.from_numpy(cpb)
+            if r_t is None:
+                x[rows] = torch.from_numpy(xb)
+                t[rows] = torch.from_numpy(d.targets(xb, cb))
+            else:  # on the GPU: c - s R^T there
+                xg = torch.from_numpy(xb).to(self.place)
+                x[rows] = xg
+                t[rows] = torch.from_numpy(cb).to(self.place) - xg.reshape(xb.shape[0], -1) @ r_t
+        return x, t, cp
+
+    def _gather(self, part: tuple[Any, Any, Any], rows: Any, global_size: int = 0) -> TensorBatch:
+        import torch
+
+        x, t, cp = part
+        if isinstance(rows, slice):
+            xb, tb, cb = x[rows], t[rows], cp[rows]
+        else:
+            r = torch.as_tensor(rows, device=self.place)
+            xb, tb, cb = x.index_select(0, r), t.index_select(0, r), cp.index_select(0, r)
+        if self.place != self.device:
+            nb = self.device.type == "cuda"
+            xb = xb.pin_memory().to(self.device, non_blocking=nb) if nb else xb.to(self.device)
+            tb, cb = tb.to(self.device, non_blocking=nb), cb.to(self.device, non_blocking=nb)
+        return TensorBatch(xb, tb, cb, global_size)
+
+    def num_train_batches(self, batch_size: int) -> int:
+        return -(-self.num_train // batch_size)
+
+    def train_batches(
+        self, epoch: int, seed: int, batch_size: int, rank: int = 0, world: int = 1
+    ) -> Iterator[TensorBatch]:
+        """This rank's share of every global batch of one epoch (global batches of
+        ``batch_size`` in the order of :func:`epoch_permutation`, each cut into ``world``
+        near-equal consecutive parts; a last batch smaller than ``world`` is dropped)."""
+        perm = epoch_permutation(self.num_train, epoch, seed)
+        for i in range(0, perm.size, batch_size):
+            rows = perm[i : i + batch_size]
+            total = rows.size
+            if world > 1:
+                if rows.size < world:
+                    return
+                rows = np.array_split(rows, world)[rank]
+            yield self._gather(self.train, rows, total)
+
+    def val_batches(self, batch_size: int, rank: int = 0, world: int = 1) -> Iterator[TensorBatch]:
+        """This rank's consecutive share of the validation split, in order."""
+        lo, hi = _share(self.num_val, rank, world)
+        for i in range(lo, hi, batch_size):
+            yield self._gather(self.val, slice(i, min(hi, i + batch_size)))
+
+
+def _share(n: int, rank: int, world: int) -> tuple[int, int]:
+    """Rows ``[lo, hi)`` of ``n`` that rank ``rank`` of ``world`` takes (near-equal parts)."""
+    base, extra = divmod(n, world)
+    lo = rank * base + min(rank, extra)
+    return lo, lo + base + (1 if rank < extra else 0)

@@ -354,7 +354,8 @@ def export_checkpoint(
         "train_time_s": round(float(ck["elapsed_s"]), 3),
         "batch_size": cfg["batch_size"],
         "seed": cfg["seed"],
-        "bf16": cfg["bf16"],
+        "precision": h[-1].get("precision", "bf16" if cfg.get("bf16") else "fp32") if h else None,
+        "device": h[-1].get("device", "cpu") if h else None,
         "val_loss": [round(x["val_loss"], 6) for x in h],
         "exported_from_checkpoint": True,
     }
