@@ -5,9 +5,10 @@ Example::
     nlwfs train --data data/quick.zarr --mode cnn+mvm --mvm mvm.safetensors --out models/
 
 trains on a CUDA GPU when there is one (``--device``), in bf16 where the hardware has it
-(``--precision auto``), and writes ``models/cnn_mvm.{ckpt.pt,history.json,curves.png,safetensors,onnx}``. A killed run
-continues with ``--resume``. Exit status: 0 done, 2 bad input, 3 NaN/inf loss (the last good
-checkpoint is kept), 130 interrupted.
+(``--precision auto``), and writes
+``models/cnn_mvm.{ckpt.pt,history.json,curves.png,safetensors,onnx}``. A killed run continues
+with ``--resume``. Exit status: 0 done, 2 bad input, 3 NaN/inf loss (the last good checkpoint is
+kept), 130 interrupted.
 
 Several GPUs or nodes: ``torchrun --nproc_per_node N -m nlwfs_train ...`` (DistributedDataParallel;
 ``--batch-size`` is the global batch, split across the processes).
@@ -164,6 +165,8 @@ def _run(args: argparse.Namespace) -> int:
         )
         return 0
     res = train(data, args.out, cfg, name=paths.name, resume=args.resume, overwrite=args.overwrite)
+    if os.environ.get("RANK", "0") != "0":  # torchrun: rank 0 reports
+        return 0
     print(
         f"done: {res.epochs} epochs, best validation J {res.best_val_loss:.5g} at epoch "
         f"{res.best_epoch} ({res.baseline['zero_val_loss']:.5g} for "

@@ -121,5 +121,5 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, tiny_cfg, tiny_
 
 def test_bf16_autocast_trains(tmp_path, tiny_ds):
     data = TrainingData(tiny_ds, "cnn")
-    res = train(data, tmp_path, small(epochs=1, bf16=True), log=quiet)
+    res = train(data, tmp_path, small(epochs=1, precision="bf16", device="cpu"), log=quiet)
     assert res.history[0]["val_loss"] < 10
