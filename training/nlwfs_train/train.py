@@ -662,6 +662,7 @@ def _train(
         sum_l1 = torch.zeros((), dtype=torch.float64, device=device)
         bad = torch.zeros((), dtype=torch.bool, device=device)
         count = 0
+        step_s = 0.0
         first_unchecked = 0
         bar = tqdm(
             total=nb,
@@ -688,6 +689,7 @@ def _train(
         )
         try:
             for i, b in enumerate(batches):
+                ts = time.perf_counter()
                 if compiled is not None:  # the first step compiles; a failure trains eagerly
                     stepper.model = compiled
                     compiled = None
@@ -699,6 +701,7 @@ def _train(
                         j, reg = stepper(b)
                 else:
                     j, reg = stepper(b)
+                step_s += time.perf_counter() - ts  # CPU: the step itself (CUDA: its launch)
                 g = b.global_size or b.size
                 if stepper.check:
                     jf, rf = float(j), float(reg)
@@ -745,6 +748,7 @@ def _train(
                 "val_loss": val,
                 "lr": lr,
                 "train_s": train_time,
+                "step_s": step_s,
                 "epoch_s": dt,
                 "samples_per_s": count / train_time,
                 "device": str(device),
