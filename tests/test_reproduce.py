@@ -74,11 +74,10 @@ def test_plans_cover_the_presets_and_the_paper_grid() -> None:
         assert all(v >= 0 for v in est.values())
     q, paper = R.plan_for("quick"), R.plan_for("paper")
     assert paper.samples == 80_000 and paper.runs == 20 and paper.iterations == 1000
-    assert paper.epochs == 100 and paper.lr_step == 20 and not paper.bf16
-    # bf16 autocast only where the CPU has bf16 units (emulated it is 10-20x slower than fp32).
-    from nlwfs.cpu import native_bf16
-
-    assert q.bf16 == native_bf16()
+    assert paper.epochs == 100 and paper.lr_step == 20
+    # bf16 autocast only where the hardware has bf16 units (emulated on a CPU it is 10-20x
+    # slower than fp32): nlwfs_train's --precision auto decides on the machine that trains.
+    assert q.precision == paper.precision == "auto" and q.device == paper.device == "auto"
     # The quick run must fit the budget (<= ~30 min of compute on 2 cores).
     assert sum(q.estimate_s(cores=2).values()) < 30 * 60
     assert sum(paper.estimate_s(cores=2).values()) > 10 * sum(q.estimate_s(cores=2).values())
@@ -386,3 +385,25 @@ def test_one_run_per_output_folder(tmp_path: Path) -> None:
         with pytest.raises(RuntimeError, match="another nlwfs reproduce"):
             R.run(tiny_plan(), tmp_path, stages=["mvm"], progress=False, log=lambda s: None)
     assert not (tmp_path / "mvm").exists()
+
+
+def test_training_device_choice(monkeypatch) -> None:
+    """Plan.device: cpu trains on the cores; auto asks torch (in a subprocess) for CUDA GPUs;
+    an explicit CUDA device that is not there is refused by name."""
+    assert R._cuda_devices("cpu") == []
+    with pytest.raises(ValueError, match="device must be"):
+        R._cuda_devices("gpu")
+
+    class Done:
+        def __init__(self, out: str) -> None:
+            self.returncode, self.stdout = 0, out
+
+    monkeypatch.setattr(R.subprocess, "run", lambda *a, **k: Done("0\n"))
+    assert R._cuda_devices("auto") == []
+    with pytest.raises(ValueError, match="no CUDA GPU"):
+        R._cuda_devices("cuda")
+    monkeypatch.setattr(R.subprocess, "run", lambda *a, **k: Done("2\n"))
+    assert R._cuda_devices("auto") == ["cuda:0", "cuda:1"]
+    assert R._cuda_devices("cuda:1") == ["cuda:1"]
+    with pytest.raises(ValueError, match="only 2 CUDA"):
+        R._cuda_devices("cuda:2")

@@ -495,6 +495,9 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
             "baseline_label",
             "seconds",
             "threads",
+            "device",
+            "precision",
+            "samples_per_s",
             "val_J",
         ],
     )
@@ -630,9 +633,13 @@ def _markdown(
         f"| dataset | {plan.samples} samples per beta (80/20), sigma log-uniform "
         f"{plan.rms_range[0]:g}-{plan.rms_range[1]:g} rad; turbulence beyond the DM: {ho_s} |"
     )
+    ran = sorted(
+        {f"{v.get('precision')} on {v.get('device')}" for v in train.values() if v.get("precision")}
+    )
+    ran_s = ", ".join(ran) if ran else f"precision {plan.precision}"
     add(
         f"| training | {plan.epochs} epochs, lr 1e-3 x0.5 every {plan.lr_step}, batch "
-        f"{plan.batch_size}, eps {plan.eps:g}{', bf16 autocast' if plan.bf16 else ', fp32'} |"
+        f"{plan.batch_size}, eps {plan.eps:g}, {ran_s} |"
     )
     precs = sorted({str(r["mvm_precision"]) for r in t2 if r.get("mvm_precision")})
     prec_s = f"; MVM applied in {', '.join(precs)}" if precs else ""

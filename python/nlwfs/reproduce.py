@@ -66,7 +66,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .config import Config
-from .cpu import native_bf16
 
 __all__ = [
     "PAPER_TABLE2",
@@ -148,7 +147,11 @@ class Plan:
     lr_step: int = 20
     batch_size: int = 64
     eps: float = 0.01
-    bf16: bool = False
+    #: nlwfs_train ``--precision``: auto = bf16 on CUDA and on CPUs with bf16 units, else fp32.
+    precision: str = "auto"
+    #: nlwfs_train ``--device``: auto = the CUDA GPUs when torch sees any (one model per GPU at
+    #: a time), else the CPU (one model per core). A runtime choice, not part of the cache key.
+    device: str = "auto"
     train_seed: int = 0
     # Stage fig5.
     fig5_betas: tuple[float, ...] = (0.0, 1 / 3, 1.0)
@@ -282,8 +285,8 @@ PLANS: dict[str, Plan] = {
         description="CPU-sized (<= 45 min from an empty 2-core machine): the paper's telescope, "
         "wavelength and seeing with 16 actuators across, 20,000 samples (a quarter with "
         "turbulence beyond the DM's reach, see README), 12 epochs (lr halved every 4), loss "
-        f"eps 0.1, {'bf16' if native_bf16() else 'fp32'} (bf16 autocast only on CPUs with bf16 "
-        "units), 10 runs x 600 iterations, alpha scan over 6 factors x 3 runs",
+        "eps 0.1, precision auto (bf16 on a GPU and on CPUs with bf16 units, fp32 elsewhere), "
+        "10 runs x 600 iterations, alpha scan over 6 factors x 3 runs",
         samples=20_000,
         # 16 actuators leave 3.2x the paper's fitting error; a CNN trained on DM shapes alone
         # misreads it and breaks the loop (README, "The quick preset").
@@ -291,11 +294,10 @@ PLANS: dict[str, Plan] = {
         epochs=12,
         lr_step=4,
         eps=0.1,
-        # bf16 autocast only on CPUs with bf16 units (AMX, AVX-512-BF16; the step cost above
-        # was measured in bf16 on AMX); elsewhere PyTorch emulates it: 1,430 against 127 ms per
-        # step in fp32 on an AMD Zen 3 (`python -m nlwfs_train.bench --preset quick --threads 2
-        # --batches 10`, 2026-12-22).
-        bf16=native_bf16(),
+        # precision "auto": bf16 autocast only where the hardware has bf16 units (AMX,
+        # AVX-512-BF16, CUDA; the step cost above was measured in bf16 on AMX); elsewhere
+        # PyTorch emulates it: 1,430 against 127 ms per step in fp32 on an AMD Zen 3
+        # (`python -m nlwfs_train.bench --preset quick --threads 2 --batches 10`, 2026-12-22).
         runs=10,
         iterations=600,
         alpha_factors=(1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0),
@@ -330,7 +332,7 @@ def describe_plan(preset: str) -> list[str]:
         f"    reproduce: {p.description}",
         f"      dataset {p.samples} samples/beta for beta {_betas(p.betas)}; train {p.epochs} "
         f"epochs (lr x0.5 every {p.lr_step}), batch {p.batch_size}, eps {p.eps:g}"
-        f"{', bf16' if p.bf16 else ''}; 6 models",
+        f", precision {p.precision}, device {p.device}; 6 models",
         f"      fig5 {len(p.fig5_rms)} RMS levels x {p.fig5_wavefronts} wavefronts; table2 "
         f"{len(p.conditions())} conditions x {p.runs} runs x {p.iterations} iterations (last "
         f"{p.last}); alpha scan {len(p.alpha_factors)} factors x {p.scan_runs} runs; fig7 "
@@ -353,8 +355,9 @@ def _gpu_estimate(p: Plan) -> str:
     cpu = sum(v for k, v in est.items() if k != "train")
     train = 6 * 2 * 3600 / 20  # ~6 min per model
     return (
-        f"~{_fmt_s(train + cpu)} (training ~{_fmt_s(train)} for 6 models, assuming a "
-        f"CUDA-enabled nlwfs_train; simulation {_fmt_s(cpu)} on 16 cores; not measured)"
+        f"~{_fmt_s(train + cpu)} (training ~{_fmt_s(train)} for 6 models with nlwfs_train on "
+        f"CUDA, --device auto; simulation {_fmt_s(cpu)} on 16 cores; not yet measured on a "
+        "GPU: benchmarks/train_throughput.py measures it)"
     )
 
 
@@ -916,7 +919,9 @@ _EPOCH_RE = re.compile(r"^epoch (\d+)/(\d+):", re.M)
 MODES = ("cnn", "cnn+mvm")
 
 
-def _train_command(ctx: Context, beta: float, mode: str, threads: int) -> list[str]:
+def _train_command(
+    ctx: Context, beta: float, mode: str, threads: int, device: str = "cpu"
+) -> list[str]:
     p = ctx.plan
     model = _model_path(ctx, beta, mode)
     cmd = [
@@ -943,12 +948,14 @@ def _train_command(ctx: Context, beta: float, mode: str, threads: int) -> list[s
         str(p.train_seed),
         "--threads",
         str(threads),
+        "--device",
+        device,
+        "--precision",
+        p.precision,
         "--resume",
         "--no-progress",
         "--no-onnx",
     ]
-    if p.bf16:
-        cmd.append("--bf16")
     if mode == "cnn+mvm":
         cmd += ["--mvm", str(_mvm_path(ctx, beta))]
     return cmd
@@ -965,11 +972,42 @@ def _check_training_available() -> None:
         )
 
 
+def _cuda_devices(spec: str) -> list[str]:
+    """The CUDA devices that ``Plan.device`` asks for (``[]``: train on the CPU). Asks torch in a
+    subprocess: nlwfs itself never imports torch."""
+    s = str(spec).strip().lower()
+    if s == "cpu":
+        return []
+    if s not in ("auto", "cuda") and not (s.startswith("cuda:") and s[5:].isdigit()):
+        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {spec!r}")
+    try:
+        r = subprocess.run(
+            [sys.executable, "-c", "import torch; print(torch.cuda.device_count())"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        count = int(r.stdout.strip() or 0) if r.returncode == 0 else 0
+    except (OSError, ValueError, subprocess.TimeoutExpired):
+        count = 0
+    if count == 0:
+        if s != "auto":
+            raise ValueError(f"device {spec!r}: torch sees no CUDA GPU here; use cpu or auto")
+        return []
+    if s.startswith("cuda:"):
+        if int(s[5:]) >= count:
+            raise ValueError(f"device {spec!r}: only {count} CUDA device(s)")
+        return [s]
+    return [f"cuda:{i}" for i in range(count)]
+
+
 def stage_train(ctx: Context) -> dict[str, Any]:
-    """Train every (beta, mode) model, one per core at a time with one torch thread each (on two
-    cores two one-thread bf16 runs beat one two-thread run: 54 vs 2 x 63 ms per step)."""
+    """Train every (beta, mode) model: on the CPU one per core at a time with one torch thread
+    each (on two cores two one-thread bf16 runs beat one two-thread run: 54 vs 2 x 63 ms per
+    step); with CUDA GPUs one model per GPU at a time, the cores shared among them."""
     _check_training_available()
     p = ctx.plan
+    gpus = _cuda_devices(p.device)
     jobs = [(b, m) for b in p.betas for m in MODES]
     done_info: dict[str, Any] = {}
     todo = []
@@ -980,8 +1018,10 @@ def stage_train(ctx: Context) -> dict[str, Any]:
             done_info[f"{beta_label(b)}/{m}"] = info
         else:
             todo.append((b, m))
-    parallel = max(1, min(_cores(), len(todo))) if todo else 1
+    slots = gpus or ["cpu"] * _cores()
+    parallel = max(1, min(len(slots), len(todo))) if todo else 1
     threads = max(1, _cores() // parallel)
+    free = list(slots[:parallel])
     total = len(jobs) * p.epochs
     bar = ctx.bar(total, "epoch", initial=len(done_info) * p.epochs)
     running: dict[tuple[float, str], tuple[subprocess.Popen[bytes], Path, float, Any]] = {}
@@ -994,26 +1034,24 @@ def stage_train(ctx: Context) -> dict[str, Any]:
         while queue or running:
             while queue and len(running) < parallel:
                 b, m = queue.pop(0)
+                dev = free.pop(0)
                 model = _model_path(ctx, b, m)
                 model.parent.mkdir(parents=True, exist_ok=True)
                 log_path = model.with_suffix(".log")
+                cmd = _train_command(ctx, b, m, threads, dev)
                 fh = open(log_path, "ab")  # noqa: SIM115 - closed when the process ends
-                fh.write(f"\n$ {' '.join(_train_command(ctx, b, m, threads))}\n".encode())
+                fh.write(f"\n$ {' '.join(cmd)}\n".encode())
                 fh.flush()
-                proc = subprocess.Popen(
-                    _train_command(ctx, b, m, threads),
-                    stdout=fh,
-                    stderr=subprocess.STDOUT,
-                    env=env,
-                )
-                running[(b, m)] = (proc, log_path, time.perf_counter(), fh)
+                proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
+                running[(b, m)] = (proc, log_path, time.perf_counter(), fh, dev)
                 shown[(b, m)] = _epochs_in_log(log_path, p.epochs)
                 ctx.log(
-                    f"  training beta {beta_label(b)} {m} ({threads} thread(s)), log {log_path}"
+                    f"  training beta {beta_label(b)} {m} on {dev} ({threads} thread(s)), "
+                    f"log {log_path}"
                 )
             time.sleep(0.5)
             for key in list(running):
-                proc, log_path, t0, fh = running[key]
+                proc, log_path, t0, fh, dev = running[key]
                 ep = _epochs_in_log(log_path, p.epochs)
                 if ep > shown[key]:
                     bar.update(ep - shown[key])
@@ -1023,6 +1061,7 @@ def stage_train(ctx: Context) -> dict[str, Any]:
                     continue
                 fh.close()
                 del running[key]
+                free.append(dev)
                 b, m = key
                 if rc != 0:
                     tail = log_path.read_text(errors="replace")[-2000:]
@@ -1042,7 +1081,7 @@ def stage_train(ctx: Context) -> dict[str, Any]:
                     f"{info['baseline_J']:.4g}), {info['seconds']:.0f} s"
                 )
     except BaseException:
-        for proc, _log, _t0, fh in running.values():
+        for proc, _log, _t0, fh, _dev in running.values():
             proc.terminate()
             try:
                 proc.wait(timeout=20)
@@ -1084,6 +1123,9 @@ def _training_info(hist: dict, seconds: float, beta: float, mode: str, threads: 
         "train_seconds": sum(e.get("epoch_s", 0.0) for e in h),
         "seconds": seconds,
         "threads": threads,
+        "device": h[-1].get("device", "cpu") if h else None,
+        "precision": h[-1].get("precision") if h else None,
+        "samples_per_s": h[-1].get("samples_per_s") if h else None,
     }
 
 
@@ -1407,7 +1449,7 @@ STAGES: tuple[Stage, ...] = (
     Stage(
         "train",
         ("dataset", "mvm"),
-        ("epochs", "lr_step", "batch_size", "eps", "bf16", "train_seed"),
+        ("epochs", "lr_step", "batch_size", "eps", "precision", "train_seed"),
         ("models",),
         stage_train,
         "CNN and CNN+MVM per beta (nlwfs_train)",
@@ -1670,6 +1712,12 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                 over[k] = v
         plan = plan.replace(config_overrides=over)
         plan.base_config()  # validate now
+    if getattr(args, "device", None):
+        if args.device != "auto":
+            _cuda_devices(args.device)  # refuse a bad or absent device now
+        plan = plan.replace(device=args.device)
+    if getattr(args, "precision", None):
+        plan = plan.replace(precision=args.precision)
     stages = None
     if args.stages:
         stages = [s.strip() for s in args.stages.split(",") if s.strip()]
@@ -1736,6 +1784,17 @@ def add_cli(
         action="append",
         metavar="FIELD=VALUE",
         help="override a config field of the preset (repeatable)",
+    )
+    s.add_argument(
+        "--device",
+        help="training device: auto (default: the CUDA GPUs when torch sees any, else the "
+        "CPU), cpu, cuda, cuda:N",
+    )
+    s.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16", "fp16"),
+        help="training precision (default auto: bf16 on a GPU and on CPUs with bf16 units, "
+        "fp32 elsewhere); part of the training stage's cache key",
     )
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
     s.set_defaults(func=_cmd_reproduce)
