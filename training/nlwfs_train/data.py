@@ -383,9 +383,8 @@ class ResidentData:
         x, t, cp = part
         if isinstance(rows, slice):
             xb, tb, cb = x[rows], t[rows], cp[rows]
-        else:
-            r = torch.as_tensor(rows, device=self.place)
-            xb, tb, cb = x.index_select(0, r), t.index_select(0, r), cp.index_select(0, r)
+        else:  # an index tensor on self.place
+            xb, tb, cb = x.index_select(0, rows), t.index_select(0, rows), cp.index_select(0, rows)
         if self.place != self.device:
             nb = self.device.type == "cuda"
             xb = xb.pin_memory().to(self.device, non_blocking=nb) if nb else xb.to(self.device)
@@ -401,15 +400,20 @@ class ResidentData:
         """This rank's share of every global batch of one epoch (global batches of
         ``batch_size`` in the order of :func:`epoch_permutation`, each cut into ``world``
         near-equal consecutive parts; a last batch smaller than ``world`` is dropped)."""
-        perm = epoch_permutation(self.num_train, epoch, seed)
-        for i in range(0, perm.size, batch_size):
-            rows = perm[i : i + batch_size]
-            total = rows.size
+        import torch
+
+        # The order goes where the data is once per epoch: no host-to-device copy per batch
+        # (on a GPU that copy would wait for the queued work and stall the pipeline).
+        perm = torch.from_numpy(epoch_permutation(self.num_train, epoch, seed)).to(self.place)
+        for i in range(0, self.num_train, batch_size):
+            total = min(batch_size, self.num_train - i)
+            lo, hi = i, i + total
             if world > 1:
-                if rows.size < world:
+                if total < world:
                     return
-                rows = np.array_split(rows, world)[rank]
-            yield self._gather(self.train, rows, total)
+                a, b = _share(total, rank, world)
+                lo, hi = i + a, i + b
+            yield self._gather(self.train, perm[lo:hi], total)
 
     def val_batches(self, batch_size: int, rank: int = 0, world: int = 1) -> Iterator[TensorBatch]:
         """This rank's consecutive share of the validation split, in order."""
