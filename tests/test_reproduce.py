@@ -407,3 +407,21 @@ def test_training_device_choice(monkeypatch) -> None:
     assert R._cuda_devices("cuda:1") == ["cuda:1"]
     with pytest.raises(ValueError, match="only 2 CUDA"):
         R._cuda_devices("cuda:2")
+
+
+def test_plan_settings_from_the_command_line() -> None:
+    p = R.plan_for("paper")
+    q = p.with_setting("epochs=30").with_setting("eps=1").with_setting("precision=fp32")
+    assert (q.epochs, q.eps, q.precision) == (30, 1.0, "fp32") and isinstance(q.eps, float)
+    ho = q.with_setting('dataset_highorder={"fraction": 0.25, "r0_range_m": [0.1, 0.4]}')
+    assert ho.dataset_highorder == {"fraction": 0.25, "r0_range_m": [0.1, 0.4]}
+    assert ho.with_setting("dataset_highorder=null").dataset_highorder is None
+    assert q.with_setting("fig7_photons=[1e4, 1e6]").fig7_photons == (1e4, 1e6)
+    for bad, msg in [
+        ("epochs=many", "expected a int"),
+        ("nope=1", "no plan field 'nope'"),
+        ("preset=quick", "no plan field 'preset'"),
+        ("epochs", "FIELD=VALUE"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            p.with_setting(bad)

@@ -204,10 +204,9 @@ class Mvm:
                 v = self._simulator().to_vector(a)
             else:
                 raise ValueError(f"expected a ({nm},) vector or a (2, {m}, {m}) map, got {a.shape}")
-        v = np.ascontiguousarray(v, dtype=np.float32)
-        if not np.all(np.isfinite(v)):
-            raise ValueError("measurements contain NaN or infinite values")
-        return v
+        # NaN and infinities are rejected by the native applier (ValueError "non-finite value
+        # in `s`"), which scans the input anyway: no second pass here (~7 us at paper size).
+        return np.ascontiguousarray(v, dtype=np.float32)
 
     def _simulator(self) -> Simulator:
         if self._sim is None:

@@ -181,6 +181,43 @@ class Plan:
         """A copy with some entries changed."""
         return dataclasses.replace(self, **changes)
 
+    def with_setting(self, item: str) -> Plan:
+        """A copy with one ``FIELD=VALUE`` entry changed (VALUE as JSON, else a string; JSON
+        lists become tuples where the field holds a tuple); ``ValueError`` names an unknown
+        field, a value of the wrong type, or a field that is not a plan setting."""
+        if "=" not in item:
+            raise ValueError(f"--plan expects FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        k = k.strip()
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        if k not in fields or k in ("preset", "costs", "config_overrides"):
+            settable = sorted(set(fields) - {"preset", "costs", "config_overrides"})
+            raise ValueError(f"--plan: no plan field {k!r}; one of {', '.join(settable)}")
+        try:
+            val: Any = json.loads(v)
+        except json.JSONDecodeError:
+            val = v
+        old = getattr(self, k)
+        if isinstance(old, tuple) and isinstance(val, list):
+            val = tuple(tuple(x) if isinstance(x, list) else x for x in val)
+        ok = (
+            val is None
+            if old is None
+            else isinstance(val, type(old))
+            or (isinstance(old, float) and isinstance(val, int) and not isinstance(val, bool))
+        )
+        if old is None and isinstance(val, dict):
+            ok = True
+        if isinstance(old, dict) and val is None:
+            ok = True
+        if not ok:
+            raise ValueError(
+                f"--plan {k}: expected a {type(old).__name__} like {old!r}, got {val!r}"
+            )
+        if isinstance(old, float) and isinstance(val, int):
+            val = float(val)
+        return self.replace(**{k: val})
+
     # -- derived ---------------------------------------------------------------------------
     def base_config(self) -> Config:
         return Config.preset(self.preset, **self.config_overrides)
@@ -1712,6 +1749,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
                 over[k] = v
         plan = plan.replace(config_overrides=over)
         plan.base_config()  # validate now
+    for item in getattr(args, "plan", None) or ():
+        plan = plan.with_setting(item)
     if getattr(args, "device", None):
         if args.device != "auto":
             _cuda_devices(args.device)  # refuse a bad or absent device now
@@ -1784,6 +1823,14 @@ def add_cli(
         action="append",
         metavar="FIELD=VALUE",
         help="override a config field of the preset (repeatable)",
+    )
+    s.add_argument(
+        "--plan",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="change a plan setting (repeatable; VALUE as JSON), e.g. --plan epochs=30 --plan "
+        '\'dataset_highorder={"fraction": 0.25, "r0_range_m": [0.1, 0.4]}\'; the stages '
+        "that depend on it rerun",
     )
     s.add_argument(
         "--device",
