@@ -378,7 +378,6 @@ class ResidentData:
         return x, t, cp
 
     def _gather(self, part: tuple[Any, Any, Any], rows: Any, global_size: int = 0) -> TensorBatch:
-        import torch
 
         x, t, cp = part
         if isinstance(rows, slice):

@@ -96,7 +96,9 @@ class TrainConfig:
     eps: float = 0.01  # loss epsilon (0.01 for simulations)
     seed: int = 0
     head_batchnorm: bool = False  # BatchNorm after the 1x1 convolution (see model.py)
-    val_batch_size: int = 256
+    #: Validation batch (None: 64 on the CPU, where 256 took 2x longer per sample on a Zen 3
+    #: (cache-bound: 1.58 against 0.81 ms at the quick size, one thread); 1024 on CUDA).
+    val_batch_size: int | None = None
     # Runtime settings, free to change on resume (each epoch's history records what ran).
     #: auto | cpu | cuda | cuda:N (auto: CUDA when available).
     device: str = "auto"
@@ -120,7 +122,7 @@ class TrainConfig:
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
         for name in ("epochs", "batch_size", "lr_step_epochs", "val_batch_size"):
-            if int(getattr(self, name)) < 1:
+            if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("lr", "lr_gamma", "eps"):
             v = float(getattr(self, name))
@@ -641,10 +643,12 @@ def _train(
         f"{torch.get_num_threads()} threads"
     )
 
+    val_bs = cfg.val_batch_size or (1024 if device.type == "cuda" else 64)
+
     def validate() -> tuple[float, float]:
         if res is not None:
-            return evaluate_resident(module, res, cfg.eps, cfg.val_batch_size, dist)
-        return evaluate(module, data, data.val_indices, cfg.eps, cfg.val_batch_size)
+            return evaluate_resident(module, res, cfg.eps, val_bs, dist)
+        return evaluate(module, data, data.val_indices, cfg.eps, val_bs)
 
     if not baseline:
         _, zero = validate()
