@@ -151,7 +151,7 @@ def run_one(preset: str, precision: str, args: argparse.Namespace, device: torch
         "precision": h["precision"],
         "device": h["device"],
         "threads": torch.get_num_threads(),
-        "compile": bool(args.compile),
+        "compile": args.compile or "off",
         "train_samples": n_train,
         "val_samples": n_val,
         "batches": nb,
@@ -211,7 +211,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--steps", type=int, default=20, help="timed pure steps per run (x3)")
     p.add_argument("--warmup", type=int, default=5)
-    p.add_argument("--compile", action="store_true", help="torch.compile the model")
+    p.add_argument(
+        "--compile",
+        nargs="?",
+        const="default",
+        default="",
+        help="torch.compile mode (default, reduce-overhead = CUDA graphs, max-autotune)",
+    )
     args = p.parse_args(argv)
     device = resolve_device(args.device)
     if args.threads:

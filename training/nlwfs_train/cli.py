@@ -93,8 +93,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--compile",
-        action="store_true",
-        help="torch.compile the model (falls back to eager where compiling fails)",
+        nargs="?",
+        const="default",
+        default="",
+        choices=("default", "reduce-overhead", "max-autotune"),
+        help="torch.compile the model (mode default; reduce-overhead adds CUDA graphs); "
+        "falls back to eager where compiling fails",
     )
     p.add_argument(
         "--head-batchnorm",

@@ -78,6 +78,7 @@ _MATH_FIELDS = (
     "head_batchnorm",
 )
 IN_MEMORY = ("auto", "on", "off")
+COMPILE_MODES = ("", "default", "reduce-overhead", "max-autotune")
 
 
 def default_schedule(config_name: str | None) -> tuple[int, int]:
@@ -108,8 +109,10 @@ class TrainConfig:
     #: auto | on | off: read the split into memory once (auto: when it fits in half the free
     #: memory; on the GPU when training there and it fits in half its free memory).
     in_memory: str = "auto"
-    #: torch.compile the model (eager fallback, with a message, where compiling fails).
-    compile: bool = False
+    #: torch.compile the model: "" (off), "default", "reduce-overhead" (CUDA graphs: one
+    #: replay per step instead of ~100 kernel launches), "max-autotune"; True means
+    #: "default". Eager fallback, with a message, where compiling fails.
+    compile: bool | str = ""
     threads: int | None = None
     progress: bool = True
     block_bytes: int = DEFAULT_BLOCK_BYTES
@@ -139,6 +142,12 @@ class TrainConfig:
         if self.in_memory not in IN_MEMORY:
             raise ValueError(f"in_memory must be one of {IN_MEMORY}, got {self.in_memory!r}")
         resolve_device_spec(self.device)
+        if self.compile is True:
+            self.compile = "default"
+        elif self.compile is False or self.compile is None:
+            self.compile = ""
+        if self.compile not in COMPILE_MODES:
+            raise ValueError(f"compile must be one of {COMPILE_MODES}, got {self.compile!r}")
 
 
 def resolve_device_spec(spec: str) -> None:
@@ -626,7 +635,7 @@ def _train(
     stepper = _Stepper(model, module, opt, cfg, device, precision, dist)
     compiled = None
     if cfg.compile:
-        compiled = torch.compile(model)
+        compiled = torch.compile(model, mode=cfg.compile)
 
     t_load = time.perf_counter()
     place = _choose_residence(data, cfg, device, log)

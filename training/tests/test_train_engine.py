@@ -171,7 +171,7 @@ def test_compile_failure_falls_back_to_eager(tmp_path, tiny_ds, monkeypatch):
     monkeypatch.setattr(torch, "compile", broken_compile)
     msgs: list[str] = []
     data = TrainingData(tiny_ds, "cnn")
-    res = train(data, tmp_path / "c", small(compile=True), log=msgs.append)
+    res = train(data, tmp_path / "c", small(compile="reduce-overhead"), log=msgs.append)
     ref = train(data, tmp_path / "e", small(), log=quiet)
     assert any("torch.compile failed" in m and "no C++ compiler" in m for m in msgs)
     assert [h["val_loss"] for h in res.history] == [h["val_loss"] for h in ref.history]
