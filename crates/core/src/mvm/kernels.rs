@@ -142,10 +142,12 @@ impl AlignedBuf {
 
 /// Asks Linux to back the untouched buffer `[p, p + bytes)` with transparent huge pages
 /// (`madvise(MADV_HUGEPAGE)`, as numpy does for its large arrays), where it is at least 4 MiB.
-/// A pass over a 22 MB matrix in 4 KiB pages misses the TLB on every page and stops the
-/// hardware prefetchers at every page boundary; with 2 MiB pages the fp32 apply at the paper
-/// size runs ~10-20 % faster on a Zen 3 VM. Purely a performance hint: failures (other
-/// systems, THP disabled) are ignored, and the results do not depend on it.
+/// A pass over a 22 MB matrix in 4 KiB pages misses the L2 TLB on every page and stops the
+/// hardware prefetchers at every page boundary. On the Zen 3 VM the kernel does get 2 MiB
+/// pages (`AnonHugePages` ~20 MB per fp32 paper-size matrix) but the fp32 apply timed the same
+/// with and without them within that machine's noise; kept as the cheap hint numpy also uses.
+/// Purely a performance hint: failures (other systems, THP disabled) are ignored, and the
+/// results do not depend on it.
 #[allow(unused_variables)]
 fn advise_huge_pages(p: *mut u8, bytes: usize) {
     #[cfg(target_os = "linux")]
