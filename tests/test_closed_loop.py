@@ -86,3 +86,23 @@ def test_bad_arguments(cfg):
         nlwfs.closed_loop(cfg, "oracle", runs=0, progress=False)
     with pytest.raises(ValueError):
         nlwfs.closed_loop(cfg, "oracle", runs=1, photons=-5, progress=False)
+
+
+def test_summary_refuses_a_window_that_is_not_positive():
+    """Issue #27, item 18: last=0 or a negative last silently averaged the wrong iterations."""
+    from nlwfs.closed_loop import LoopResult
+
+    r = LoopResult(
+        config=nlwfs.Config.preset("quick"),
+        reconstructor="test",
+        seed=0,
+        photons=None,
+        strehl=np.full((2, 10), 0.5, np.float32),
+        residual_rms=np.ones((2, 10), np.float32),
+        clipped=np.zeros(2, np.int64),
+    )
+    assert r.summary(last=3)["strehl_mean_pct"] == 50.0
+    assert r.summary(last=50)["last"] == 10.0
+    for bad in (0, -5, 2.5, True):
+        with pytest.raises(ValueError, match="last must be a positive integer"):
+            r.summary(last=bad)

@@ -78,8 +78,31 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= v < 2**63:
+        raise argparse.ArgumentTypeError(f"seed must be in [0, 2**63), got {v}")
+    return v
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     p = argparse.ArgumentParser(prog="nlwfs", description=__doc__)
+    p.add_argument("--version", action="version", version=f"nlwfs {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("presets", help="list the configuration presets")
@@ -87,9 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="a short simulation: sensor response vs input RMS")
     _add_config_args(s)
-    s.add_argument("--frames", type=int, default=32)
-    s.add_argument("--levels", type=int, default=8)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--frames", type=_positive_int, default=32)
+    s.add_argument("--levels", type=_positive_int, default=8)
+    s.add_argument("--seed", type=_seed, default=0)
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser(
@@ -131,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, OverflowError, OSError) as e:  # OSError: also a full or read-only disk
         print(f"nlwfs: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -44,8 +44,11 @@ class LoopResult:
 
     def summary(self, last: int = 100) -> dict[str, float]:
         """Mean and standard deviation over runs of each run's mean Strehl over the last
-        ``last`` iterations (the paper's Table 2 statistic), in per cent."""
-        last = min(last, self.strehl.shape[1])
+        ``last`` iterations (the paper's Table 2 statistic), in per cent. ``last`` must be a
+        positive integer (more than the run has means all of it)."""
+        if isinstance(last, bool) or not isinstance(last, int | np.integer) or last < 1:
+            raise ValueError(f"last must be a positive integer, got {last!r}")
+        last = min(int(last), self.strehl.shape[1])
         per_run = self.strehl[:, -last:].mean(axis=1) * 100.0
         rms = self.residual_rms[:, -last:].mean(axis=1)
         return {
