@@ -259,3 +259,24 @@ def test_dataset_with_highorder_is_recorded_and_deterministic(cfg, tmp_path):
     np.testing.assert_array_equal(differs, r0s > 0)
     with pytest.raises(ValueError, match="highorder"):
         dataset.generate(cfg, 24, tmp_path / "c.zarr", seed=2, highorder=ho, resume=True)
+
+
+@pytest.mark.parametrize("bad", ['"[1]"', "[1]", "not json", '{"matrix_sha256": 5}'])
+def test_malformed_mvm_metadata_is_a_clear_error(files, tmp_path, bad):
+    """Issue #27, item 12: a cnn+mvm model whose 'mvm' metadata is not a JSON object gave an
+    AttributeError from Reconstructor.load; now a ValueError that names the file and entry."""
+    from safetensors import safe_open
+    from safetensors.numpy import load_file, save_file
+
+    src = files["cnn+mvm"]
+    with safe_open(str(src), framework="numpy") as f:
+        meta = dict(f.metadata())
+    meta["mvm"] = json.loads(bad) if bad.startswith('"') else bad
+    if not isinstance(meta["mvm"], str):
+        meta["mvm"] = json.dumps(meta["mvm"])
+    p = tmp_path / "bad.safetensors"
+    save_file(load_file(str(src)), str(p), meta)
+    with pytest.raises(ValueError, match="metadata 'mvm"):
+        nlwfs.Reconstructor.load(p, mvm=files["mvm"])
+    # check_mvm=False does not read the entry at all
+    nlwfs.Reconstructor.load(p, mvm=files["mvm"], check_mvm=False)

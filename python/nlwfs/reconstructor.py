@@ -82,7 +82,7 @@ class Reconstructor:
                     f"{meta.get('config_hash')!r}: they were made for different systems"
                 )
             if check_mvm:
-                want = json.loads(meta.get("mvm", "null") or "null") or {}
+                want = _mvm_record(meta.get("mvm"), p)
                 sha = want.get("matrix_sha256")
                 if sha and sha != _matrix_sha256(m.matrix):
                     raise ValueError(
@@ -217,3 +217,25 @@ def _model_config(meta: dict[str, str], path: str) -> Config:
         return Config.from_json(meta["config"])
     except (KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path} records no valid nlwfs config ({e})") from None
+
+
+def _mvm_record(text: Any, path: str) -> dict[str, Any]:
+    """The model's ``mvm`` metadata entry (JSON object text, or absent) as a dict; any other
+    content is a ``ValueError`` naming the file (issue #27, item 12)."""
+    if text is None or text == "":
+        return {}
+    try:
+        rec = json.loads(text)
+    except (TypeError, json.JSONDecodeError):
+        raise ValueError(f"{path}: metadata 'mvm' is not JSON: {str(text)[:80]!r}") from None
+    if rec is None:
+        return {}
+    if not isinstance(rec, dict):
+        raise ValueError(
+            f"{path}: metadata 'mvm' must be a JSON object, got {type(rec).__name__} "
+            f"{str(text)[:80]!r}"
+        )
+    sha = rec.get("matrix_sha256")
+    if sha is not None and not isinstance(sha, str):
+        raise ValueError(f"{path}: metadata 'mvm.matrix_sha256' must be a string, got {sha!r}")
+    return rec
