@@ -364,3 +364,34 @@ def test_lazy_reading_matches_full_reading(reference, tiny):
     assert m2._arr is None
     np.testing.assert_array_equal(m2[idx], full[idx])
     assert "300 samples" in repr(ds)
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda m: m.pop("store_token"), "'store_token' is missing"),
+        (lambda m: m.update(num_chunks=10**9), "'num_chunks' is 1000000000"),
+        (lambda m: m.update(chunk_size="64"), "'chunk_size' must be an integer"),
+        (lambda m: m.update(n_train=1), "'n_train'"),
+        (lambda m: m.pop("config"), "'config' is missing"),
+    ],
+)
+def test_damaged_metadata_is_refused_by_name(reference, tmp_path, capsys, damage, message):
+    """Issue #27, items 11 and 21: a store missing `store_token` gave a KeyError traceback
+    from `nlwfs dataset info`, a corrupted `num_chunks = 10**9` made `open` run for hours."""
+    import json
+    import shutil
+
+    from nlwfs.cli import main
+
+    src = Path(reference[0].path)
+    dst = tmp_path / "d.zarr"
+    shutil.copytree(src, dst)
+    doc = json.loads((dst / "zarr.json").read_text())
+    damage(doc["attributes"][D._ATTR])
+    (dst / "zarr.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=message):
+        D.open(dst)
+    assert main(["dataset", "info", str(dst)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("nlwfs: error:") and "damaged" in err and "Traceback" not in err

@@ -339,7 +339,35 @@ def _meta_or_raise(path: Path) -> dict[str, Any]:
             f"dataset {str(path)!r} has format version {meta.get('format_version')}, this nlwfs "
             f"reads version {FORMAT_VERSION}; regenerate it with --overwrite"
         )
+    _check_meta(path, meta)
     return meta
+
+
+def _check_meta(path: Path, meta: dict[str, Any]) -> None:
+    """Refuse damaged metadata by name (issue #27, items 11 and 21): a missing or mistyped
+    entry, or a chunk count that does not follow from the sample count and chunk size (a
+    corrupted ``num_chunks = 10**9`` made ``open`` run for hours)."""
+
+    def bad(key: str, why: str) -> ValueError:
+        return ValueError(f"dataset {str(path)!r}: metadata {key!r} {why}; the store is damaged")
+
+    for key in ("store_token", "n_samples", "chunk_size", "num_chunks", "n_train", "n_val"):
+        v = meta.get(key)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise bad(key, "is missing" if v is None else f"must be an integer, got {v!r}")
+    for key in ("config", "config_hash"):
+        if not isinstance(meta.get(key), str):
+            raise bad(key, "is missing" if meta.get(key) is None else "must be a string")
+    n, cs = meta["n_samples"], meta["chunk_size"]
+    if n < 1 or cs < 1:
+        raise bad("n_samples" if n < 1 else "chunk_size", "must be positive")
+    if meta["num_chunks"] != -(-n // cs):
+        raise bad(
+            "num_chunks",
+            f"is {meta['num_chunks']}, but {n} samples in chunks of {cs} make {-(-n // cs)}",
+        )
+    if meta["n_train"] < 0 or meta["n_val"] < 0 or meta["n_train"] + meta["n_val"] != n:
+        raise bad("n_train", f"+ n_val must be n_samples ({n})")
 
 
 def _auto_chunk_size(config: Config) -> int:
