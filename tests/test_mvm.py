@@ -144,6 +144,11 @@ def test_from_interaction_matrix_at_each_precision(cfg, sim, mvm):
         assert np.linalg.norm(got - direct) / np.linalg.norm(direct) <= tol, prec
     with pytest.raises(ValueError, match="precision"):
         nlwfs.Mvm.from_interaction_matrix(ia, alpha, cfg, precision="int4")
+    # Issue #27, item 4: a matrix of another system's shape was accepted (reconstruct_batch of
+    # 3 maps then returned 6 rows); now refused, naming both shapes.
+    for bad in (ia[:-4], ia[:, :-1], np.vstack([ia, ia])):
+        with pytest.raises(ValueError, match=f"{bad.shape[0]} x {bad.shape[1]}, but config"):
+            nlwfs.Mvm.from_interaction_matrix(bad, alpha, cfg)
 
 
 def test_bad_input(sim, mvm):

@@ -88,6 +88,14 @@ class Mvm:
         arr = np.ascontiguousarray(a, dtype=np.float32)
         if arr.ndim != 2 or not np.all(np.isfinite(arr)):
             raise ValueError("`a` must be a finite 2-D (n_meas, n_act) array")
+        sim = Simulator(config)  # ~3 ms at paper size: the shapes the config implies
+        want = (sim.num_measurements, sim.num_actuators)
+        if arr.shape != want:
+            raise ValueError(
+                f"interaction matrix is {arr.shape[0]} x {arr.shape[1]}, but config "
+                f"{config.name!r} (hash {config.hash()}) has {want[0]} measurements x {want[1]} "
+                "actuators"
+            )
         native = _native.Mvm.from_interaction_matrix(
             arr, float(alpha), config.core_json(), str(precision)
         )
