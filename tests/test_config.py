@@ -59,3 +59,22 @@ def test_unknown_field_and_preset():
 def test_json_round_trip():
     c = nlwfs.Config.preset("quick", beta=1.0)
     assert nlwfs.Config.from_json(c.to_json()) == c
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("r0_m", 1e-9),  # issue #27 item 2: Strehl 51,335 in a closed loop before
+        ("photons", 3.4e38),  # item 10: all-zero frames before
+        ("influence_sigma_pitch", 1e6),  # item 15: an all-zero MVM before
+        ("influence_cutoff_pitch", 0.1),
+    ],
+)
+def test_fields_outside_the_models_range_are_refused(field, value):
+    with pytest.raises(ValueError, match=field):
+        nlwfs.Config.preset("quick", **{field: value})
+
+
+def test_the_papers_seeing_range_is_accepted():
+    for r0 in (0.067, 0.1, 0.2, 0.02):
+        assert nlwfs.Config.preset("paper", r0_m=r0).r0_m == r0

@@ -85,6 +85,10 @@ impl Default for SimConfig {
     }
 }
 
+/// Largest pupil diameter over Fried parameter (at the sensing wavelength) a config may have
+/// (see [`SimConfig::validate`]).
+pub const MAX_D_OVER_R0: f64 = 1000.0;
+
 fn positive(field: &'static str, v: f64) -> Result<()> {
     if v.is_finite() && v > 0.0 {
         Ok(())
@@ -122,6 +126,61 @@ impl SimConfig {
         serde_json::to_string(self).expect("config serialises")
     }
 
+    /// Physical ranges where the model is valid (issue #27, items 2, 10, 15).
+    ///
+    /// * `D / r0` at the sensing wavelength at most [`MAX_D_OVER_R0`]: the phase RMS over the
+    ///   pupil then stays below ~330 rad (Kolmogorov, `sqrt(1.03 (D/r0)^(5/3))`), its peaks well
+    ///   inside the accurate range of the fast sine/cosine (~8000 rad); `r0 = 1e-9` m gave
+    ///   Strehl ratios above 1 before.
+    /// * `photons` at most 1e18 per frame: the pupil images' float32 counts stay finite (3.4e38
+    ///   gave all-zero frames).
+    /// * `influence_sigma_pitch` at most 10 and `influence_cutoff_pitch` at least half of it and
+    ///   at most 20: wider Gaussians, or a cut-off far inside one, leave influence functions that
+    ///   are zero or constant to float precision (an all-zero MVM before).
+    fn validate_ranges(&self) -> Result<()> {
+        let d_r0 = self.diameter_m / self.r0_at_sensing_m();
+        if d_r0 > MAX_D_OVER_R0 {
+            return Err(Error::config(
+                "r0_m",
+                format!(
+                    "gives D / r0 = {d_r0:.3e} at the sensing wavelength, beyond the model's \
+                     range (at most {MAX_D_OVER_R0}: r0 >= {:.3e} m at {} m for this D and \
+                     wavelength)",
+                    self.r0_m * d_r0 / MAX_D_OVER_R0,
+                    self.r0_wavelength_m
+                ),
+            ));
+        }
+        if self.photons > 1e18 {
+            return Err(Error::config(
+                "photons",
+                format!("must be at most 1e18 per frame, got {}", self.photons),
+            ));
+        }
+        if self.influence_sigma_pitch > 10.0 {
+            return Err(Error::config(
+                "influence_sigma_pitch",
+                format!(
+                    "must be at most 10 (pitches), got {}",
+                    self.influence_sigma_pitch
+                ),
+            ));
+        }
+        if self.influence_cutoff_pitch > 20.0
+            || self.influence_cutoff_pitch < 0.5 * self.influence_sigma_pitch
+        {
+            return Err(Error::config(
+                "influence_cutoff_pitch",
+                format!(
+                    "must be in [0.5 x influence_sigma_pitch, 20] = [{}, 20] pitches, got {}",
+                    0.5 * self.influence_sigma_pitch,
+                    self.influence_cutoff_pitch
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// Check every field; the error names the offending field.
     pub fn validate(&self) -> Result<()> {
         positive("wavelength_m", self.wavelength_m)?;
@@ -135,6 +194,7 @@ impl SimConfig {
         positive("r0_wavelength_m", self.r0_wavelength_m)?;
         positive("outer_scale_m", self.outer_scale_m)?;
         positive("loop_hz", self.loop_hz)?;
+        self.validate_ranges()?;
         if !(self.beta.is_finite() && (0.0..=1.0).contains(&self.beta)) {
             return Err(Error::config(
                 "beta",
@@ -274,6 +334,66 @@ mod tests {
         let c2 = SimConfig::from_json(r#"{"beta": 0.0, "name": "x"}"#).unwrap();
         assert_eq!(c2.beta, 0.0);
         assert_eq!(c2.pupil_pixels, 256);
+    }
+
+    #[test]
+    fn physical_ranges_name_their_field() {
+        let cases: [(SimConfig, &str); 5] = [
+            (
+                SimConfig {
+                    r0_m: 1e-9,
+                    ..SimConfig::default()
+                },
+                "r0_m",
+            ),
+            (
+                SimConfig {
+                    photons: 3.4e38,
+                    ..SimConfig::default()
+                },
+                "photons",
+            ),
+            (
+                SimConfig {
+                    influence_sigma_pitch: 1e6,
+                    ..SimConfig::default()
+                },
+                "influence_sigma_pitch",
+            ),
+            (
+                SimConfig {
+                    influence_cutoff_pitch: 0.1,
+                    ..SimConfig::default()
+                },
+                "influence_cutoff_pitch",
+            ),
+            (
+                SimConfig {
+                    influence_cutoff_pitch: 25.0,
+                    ..SimConfig::default()
+                },
+                "influence_cutoff_pitch",
+            ),
+        ];
+        for (c, field) in cases {
+            let e = c.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{field}: {e}");
+        }
+        // The edge of the r0 range: D / r0 = 1000 at the sensing wavelength passes.
+        let c = SimConfig::default();
+        let r0 = c.r0_m * (c.diameter_m / c.r0_at_sensing_m()) / MAX_D_OVER_R0;
+        SimConfig {
+            r0_m: r0 * 1.0001,
+            ..c.clone()
+        }
+        .validate()
+        .unwrap();
+        assert!(SimConfig {
+            r0_m: r0 * 0.999,
+            ..c
+        }
+        .validate()
+        .is_err());
     }
 
     #[test]
