@@ -172,3 +172,32 @@ def test_error_messages_name_the_problem(small):
 def test_bad_type_for_config():
     with pytest.raises(ValueError):
         nlwfs.Simulator({"beta": 0})
+
+
+def test_one_rule_for_integer_arguments():
+    """Issue #27, item 19: first_index=1.5 ran as 1, '3' was accepted, 2**64 - 1 wrapped so that
+    row 1 reused noise stream 0; calibrate(seed=1.7) and n_val=2.5 were truncated. Now: an int or
+    numpy integer in range, else a ValueError naming the argument."""
+    cfg = nlwfs.Config.preset(
+        "quick", pupil_pixels=32, output_pixels=8, actuators_across=4, filter_halfwidth_lod=8
+    )
+    sim = nlwfs.Simulator(cfg)
+    c = np.zeros((2, sim.num_actuators), np.float32)
+    a = sim.measure_batch(c, photons=1e4, seed=np.int64(3), first_index=np.uint8(5))
+    b = sim.measure_batch(c, photons=1e4, seed=3, first_index=5)
+    assert a.tobytes() == b.tobytes()
+    for bad in (1.5, "3", True, -1, 2**64 - 1):
+        with pytest.raises(ValueError, match="first_index"):
+            sim.measure_batch(c, photons=1e4, seed=0, first_index=bad)
+    sim.measure_batch(c[:1], photons=1e4, seed=0, first_index=2**64 - 1)  # one row: no wrap
+    for bad in (1.0, "1", 2**64, -1):
+        with pytest.raises(ValueError, match="seed"):
+            sim.measure(c[0], photons=1e4, seed=bad)
+    for kw, name in (
+        ({"seed": 1.7}, "seed"),
+        ({"n_val": 2.5}, "n_val"),
+        ({"n_val": 2**62}, "n_val"),
+        ({"n_val": 0}, "n_val"),
+    ):
+        with pytest.raises(ValueError, match=name):
+            nlwfs.Mvm.calibrate(sim, **kw)

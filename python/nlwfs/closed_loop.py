@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _native
+from ._args import integer
 from .config import Config
 
 __all__ = ["LoopResult", "closed_loop"]
@@ -131,10 +132,8 @@ def closed_loop(
     """
     if not isinstance(config, Config):
         raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
-    if isinstance(runs, bool) or not isinstance(runs, int | np.integer) or runs < 1:
-        raise ValueError(f"`runs` must be a positive integer, got {runs!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"`seed` must be a non-negative integer, got {seed!r}")
+    runs = integer("runs", runs, 1, 1_000_000)
+    seed = integer("seed", seed)
     ph = config.photons if photons == "config" else photons
     if ph is not None:
         ph = float(ph)

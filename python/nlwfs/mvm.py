@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _native
+from ._args import integer
 from .config import Config
 from .simulator import Simulator
 
@@ -55,10 +56,10 @@ class Mvm:
         ph = cfg.photons if photons == "config" else photons
         if ph is not None and not (np.isfinite(float(ph)) and float(ph) > 0):
             raise ValueError(f"`photons` must be > 0 or None, got {photons!r}")
-        if isinstance(seed, bool) or int(seed) < 0:
-            raise ValueError(f"`seed` must be a non-negative integer, got {seed!r}")
-        if int(n_val) < 1:
-            raise ValueError(f"`n_val` must be >= 1, got {n_val!r}")
+        seed = integer("seed", seed)
+        # n_val validation shapes of n_meas floats each: 1e6 is ~26 GB at paper size (2**62
+        # overflowed a capacity in faer, issue #27 item 8).
+        n_val = integer("n_val", n_val, 1, 1_000_000)
         lo, hi = rms_range if rms_range is not None else (0.003, 5.0 if cfg.beta == 0 else 0.3)
         if not (0 < lo <= hi):
             raise ValueError(f"`rms_range` must satisfy 0 < lo <= hi, got {rms_range!r}")
@@ -70,8 +71,8 @@ class Mvm:
         native = _native.Mvm.calibrate(
             simulator._sim,
             None if ph is None else float(ph),
-            int(seed),
-            int(n_val),
+            seed,
+            n_val,
             float(lo),
             float(hi),
             float(cfg.push_rad),

@@ -8,6 +8,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _native
+from ._args import U64_MAX, integer
 from .config import Config
 
 __all__ = ["Simulator"]
@@ -32,9 +33,7 @@ def _as_f32(
 def _seed(seed: int | None) -> int:
     if seed is None:
         return secrets.randbits(63)
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"`seed` must be a non-negative integer or None, got {seed!r}")
-    return int(seed)
+    return integer("seed", seed)
 
 
 def _photons(photons: float | None) -> float | None:
@@ -129,13 +128,13 @@ class Simulator:
         if a.ndim != 2:
             raise ValueError(f"`coeffs` must have shape (B, {self.num_actuators}), got {a.shape}")
         c = _as_f32(a, "coeffs", (a.shape[0], self.num_actuators))
-        if isinstance(first_index, bool) or int(first_index) < 0:
-            raise ValueError(f"`first_index` must be a non-negative integer, got {first_index!r}")
+        # Stream indices first_index .. first_index + B - 1 must not wrap around.
+        first_index = integer("first_index", first_index, 0, U64_MAX - max(0, a.shape[0] - 1))
         e = None
         if extra_phase is not None:
             n = self.config.pupil_pixels
             e = _as_f32(extra_phase, "extra_phase", (a.shape[0], n, n))
-        return self._sim.measure_batch(c, _photons(photons), _seed(seed), int(first_index), e)
+        return self._sim.measure_batch(c, _photons(photons), _seed(seed), first_index, e)
 
     def to_vector(self, maps: ArrayLike) -> NDArray[np.float32]:
         """Measurement vectors ``(..., num_measurements)`` (valid pixels, x then y) from maps
