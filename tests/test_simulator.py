@@ -201,3 +201,18 @@ def test_one_rule_for_integer_arguments():
     ):
         with pytest.raises(ValueError, match=name):
             nlwfs.Mvm.calibrate(sim, **kw)
+
+
+def test_photons_per_call_are_bounded():
+    """Issue #27, item 10: photons >= 3.4e38 gave all-zero measurements with no error."""
+    cfg = nlwfs.Config.preset(
+        "quick", pupil_pixels=32, output_pixels=8, actuators_across=4, filter_halfwidth_lod=8
+    )
+    sim = nlwfs.Simulator(cfg)
+    c = np.zeros(sim.num_actuators, np.float32)
+    assert np.isfinite(sim.measure(c, photons=1e18, seed=0)).all()
+    for bad in (3.4e38, float("inf"), 0.0, -1.0):
+        with pytest.raises(ValueError, match="photons"):
+            sim.measure(c, photons=bad, seed=0)
+        with pytest.raises(ValueError, match="photons"):
+            nlwfs.Mvm.calibrate(sim, photons=bad)

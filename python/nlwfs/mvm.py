@@ -54,8 +54,8 @@ class Mvm:
             raise ValueError(f"`simulator` must be an nlwfs.Simulator, got {type(simulator)}")
         cfg = simulator.config
         ph = cfg.photons if photons == "config" else photons
-        if ph is not None and not (np.isfinite(float(ph)) and float(ph) > 0):
-            raise ValueError(f"`photons` must be > 0 or None, got {photons!r}")
+        if ph is not None and not (np.isfinite(float(ph)) and 0 < float(ph) <= 1e18):
+            raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
         seed = integer("seed", seed)
         # n_val validation shapes of n_meas floats each: 1e6 is ~26 GB at paper size (2**62
         # overflowed a capacity in faer, issue #27 item 8).

@@ -40,8 +40,9 @@ def _photons(photons: float | None) -> float | None:
     if photons is None:
         return None
     p = float(photons)
-    if not np.isfinite(p) or p <= 0:
-        raise ValueError(f"`photons` must be a finite number > 0 or None, got {photons!r}")
+    # At most 1e18 per frame, as in Config: 3.4e38 gave all-zero frames (issue #27, item 10).
+    if not np.isfinite(p) or p <= 0 or p > 1e18:
+        raise ValueError(f"`photons` must be a number in (0, 1e18] or None, got {photons!r}")
     return p
 
 
