@@ -137,8 +137,8 @@ def closed_loop(
     ph = config.photons if photons == "config" else photons
     if ph is not None:
         ph = float(ph)
-        if not np.isfinite(ph) or ph <= 0:
-            raise ValueError(f"`photons` must be > 0 or None, got {photons!r}")
+        if not np.isfinite(ph) or ph <= 0 or ph > 1e18:
+            raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
     kind, obj = _native_reconstructor(reconstructor, config)
     name = getattr(reconstructor, "name", None) or (
         reconstructor if isinstance(reconstructor, str) else kind
