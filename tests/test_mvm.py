@@ -1,5 +1,8 @@
 """nlwfs.Mvm: calibration, reconstruction, persistence, reduced precision, bad input."""
 
+import os
+import stat
+
 import nlwfs
 import numpy as np
 import pytest
@@ -175,3 +178,65 @@ def test_mvm_closes_the_loop(cfg, mvm):
     c = cfg.replace(iterations=60, r0_m=0.2, wind_ms=5.0)
     closed = nlwfs.closed_loop(c, mvm, runs=2, seed=2, progress=False)
     assert closed.strehl[:, -20:].mean() > 3 * closed.strehl[:, 0].mean()
+
+
+def _tiny_mvm_file(tmp_path):
+    cfg = nlwfs.Config.preset(
+        "quick", pupil_pixels=32, output_pixels=8, actuators_across=4, filter_halfwidth_lod=8
+    )
+    m = nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50)
+    p = tmp_path / "m.safetensors"
+    m.save(p)
+    return m, p
+
+
+def test_load_refuses_a_config_that_contradicts_the_matrix(tmp_path):
+    """Issue #27, item 17: a file whose stored config contradicts its matrix shapes loaded."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.numpy import load_file, save_file
+
+    _, p = _tiny_mvm_file(tmp_path)
+    with safe_open(str(p), framework="numpy") as f:
+        meta = dict(f.metadata())
+    cfg = json.loads(meta["config"])
+    cfg["actuators_across"] = 6  # another DM: more actuators than the matrix has columns
+    meta["config"] = json.dumps(cfg)
+    bad = tmp_path / "bad.safetensors"
+    save_file(load_file(str(p)), str(bad), meta)
+    with pytest.raises(ValueError, match="inconsistent"):
+        nlwfs.Mvm.load(bad)
+
+
+def test_load_refuses_non_regular_and_oversized_files(tmp_path):
+    """Issue #27, item 13: no size cap (a 20 GB sparse file or /dev/zero was read until memory
+    ran out)."""
+    big = tmp_path / "big.safetensors"
+    with open(big, "wb") as f:
+        f.truncate(3 << 30)  # sparse: no disk used
+    with pytest.raises(ValueError, match="GiB"):
+        nlwfs.Mvm.load(big)
+    with pytest.raises(ValueError, match="not a regular file"):
+        nlwfs.Mvm.load("/dev/zero")
+
+
+def test_save_refuses_links_and_special_files(tmp_path):
+    """Issue #27, item 9: save replaced whatever was at the path (a symlink became a file, a
+    FIFO was destroyed)."""
+    m, p = _tiny_mvm_file(tmp_path)
+    link = tmp_path / "link.safetensors"
+    link.symlink_to(p)
+    with pytest.raises(ValueError, match="symbolic link"):
+        m.save(link)
+    assert link.is_symlink()
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="not a regular file"):
+        m.save(fifo)
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    (tmp_path / "dir").mkdir()
+    with pytest.raises(ValueError, match="not a regular file"):
+        m.save(tmp_path / "dir")
+    m.save(p)  # a regular file is replaced
+    assert nlwfs.Mvm.load(p).alpha == pytest.approx(m.alpha)

@@ -10,6 +10,7 @@ function.
 from __future__ import annotations
 
 import os
+import stat
 from typing import Any
 
 import numpy as np
@@ -21,6 +22,10 @@ from .config import Config
 from .simulator import Simulator
 
 __all__ = ["Mvm"]
+
+
+#: Largest MVM file :meth:`Mvm.load` reads (bytes).
+MAX_FILE_BYTES = 2 << 30
 
 
 class Mvm:
@@ -123,6 +128,16 @@ class Mvm:
         p = os.fspath(path)
         if not os.path.exists(p):
             raise FileNotFoundError(f"no MVM file at {p}")
+        st = os.stat(p)
+        # Issue #27, item 13: no size cap before (a 20 GB sparse file or /dev/zero was read
+        # until memory ran out). A paper-size MVM is ~70 MB; the CNN loader caps at 2 GiB too.
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"{p} is not a regular file")
+        if st.st_size > MAX_FILE_BYTES:
+            raise ValueError(
+                f"{p} is {st.st_size / 2**30:.1f} GiB, more than an MVM file may be "
+                f"({MAX_FILE_BYTES / 2**30:.0f} GiB)"
+            )
         native = _native.Mvm.load(
             p, None if config is None else config.core_json(), precision, int(threads)
         )
@@ -130,11 +145,27 @@ class Mvm:
         cfg = config if config is not None else (Config.from_json(stored) if stored else None)
         if cfg is None:
             raise ValueError(f"{p} records no config")
-        return cls(native, cfg)
+        # Issue #27, item 17: the stored config must agree with the matrix it describes.
+        sim = Simulator(cfg)
+        got = (native.num_measurements, native.num_actuators)
+        want = (sim.num_measurements, sim.num_actuators)
+        if got != want:
+            raise ValueError(
+                f"{p}: its matrix is for {got[0]} measurements x {got[1]} actuators, but its "
+                f"config gives {want[0]} x {want[1]}; the file is inconsistent"
+            )
+        return cls(native, cfg, sim)
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Save R, A, alpha, the sweep and the config (safetensors with metadata)."""
-        self._m.save(os.fspath(path))
+        """Save R, A, alpha, the sweep and the config (safetensors with metadata), replacing a
+        regular file at ``path``; a symbolic link, FIFO, device or folder there is refused
+        (``ValueError``; issue #27, item 9: a FIFO or ``/dev/full`` was replaced before)."""
+        p = os.fspath(path)
+        if os.path.islink(p):
+            raise ValueError(f"{p} is a symbolic link: save to its target path instead")
+        if os.path.exists(p) and not stat.S_ISREG(os.stat(p).st_mode):
+            raise ValueError(f"{p} exists and is not a regular file; refusing to replace it")
+        self._m.save(p)
 
     # -- properties ---------------------------------------------------------------------------
     @property
