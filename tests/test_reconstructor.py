@@ -280,3 +280,18 @@ def test_malformed_mvm_metadata_is_a_clear_error(files, tmp_path, bad):
         nlwfs.Reconstructor.load(p, mvm=files["mvm"])
     # check_mvm=False does not read the entry at all
     nlwfs.Reconstructor.load(p, mvm=files["mvm"], check_mvm=False)
+
+
+def test_overflowing_input_is_an_error(files, sim):
+    """Issue #27, item 14: reconstruct(np.full(..., 3e38)) returned NaN/inf without an error."""
+    n = sim.config.output_pixels
+    for mode in ("cnn", "cnn+mvm"):
+        rec = nlwfs.Reconstructor.load(files[mode], mvm=files["mvm"])
+        assert np.isfinite(rec.reconstruct(np.zeros((2, n, n), np.float32))).all()
+        with pytest.raises(ValueError, match="normalised differences up to 3e"):
+            rec.reconstruct(np.full((2, n, n), 3e38, np.float32))
+        with pytest.raises(ValueError, match="normalised differences up to 3e"):
+            rec.reconstruct_batch(np.full((3, 2, n, n), 3e38, np.float32))
+        # raw pupil images that overflow: the outputs are checked
+        out = rec.reconstruct(np.full((4, n, n), 3e38, np.float32))
+        assert np.isfinite(out).all()  # normalised to differences first: no overflow

@@ -34,6 +34,10 @@ def _matrix_sha256(matrix: NDArray[np.float32]) -> str:
     return hashlib.sha256(a.tobytes()).hexdigest()
 
 
+#: Largest magnitude accepted in a (2, n, n) frame of normalised differences.
+MAX_NORMALISED_DIFFERENCE = 1e3
+
+
 class Reconstructor:
     """A measurement-to-coefficients reconstructor; build it with :meth:`load` or
     :meth:`from_mvm`. Usable as the reconstructor of :func:`nlwfs.closed_loop`."""
@@ -174,17 +178,26 @@ class Reconstructor:
         v = np.ascontiguousarray(a, dtype=np.float32)
         if not np.all(np.isfinite(v)):
             raise ValueError("frames contain NaN or infinite values")
+        if not images:
+            # Per-pixel normalised differences lie in [-1, 1]; 1e3 leaves room for data
+            # normalised another way and catches values like 3e38 (issue #27, item 14).
+            big = float(np.max(np.abs(v)))
+            if big > MAX_NORMALISED_DIFFERENCE:
+                raise ValueError(
+                    f"frames hold normalised differences up to {big:.3g} in magnitude; they lie "
+                    f"in [-1, 1] (at most {MAX_NORMALISED_DIFFERENCE:g} accepted)"
+                )
         return v, images
 
     def reconstruct(self, frame: ArrayLike) -> NDArray[np.float32]:
         """Coefficients ``(num_modes,)`` float32 for one ``(2, n, n)`` or ``(4, n, n)`` frame."""
         v, images = self._frames(frame, batch=False)
-        return self._r.reconstruct(v, images)[0]
+        return _finite(self._r.reconstruct(v, images), frame)[0]
 
     def reconstruct_batch(self, frames: ArrayLike) -> NDArray[np.float32]:
         """Coefficients ``(B, num_modes)`` for ``(B, 2, n, n)`` or ``(B, 4, n, n)`` frames."""
         v, images = self._frames(frames, batch=True)
-        return self._r.reconstruct(v, images)
+        return _finite(self._r.reconstruct(v, images), frames)
 
     __call__ = reconstruct
 
@@ -195,6 +208,19 @@ class Reconstructor:
                 f"(sensor hash {self.config.sensor_hash()} vs {config.sensor_hash()})"
             )
         return "reconstructor", self._r
+
+
+def _finite(out: NDArray[np.float32], frames: Any) -> NDArray[np.float32]:
+    """Issue #27, item 14: finite inputs far outside the sensor's range (e.g. 3e38) overflowed
+    to NaN/inf coefficients silently; a check of the outputs (~1 us at paper size) makes that a
+    ``ValueError``."""
+    if not np.isfinite(out).all():
+        big = float(np.max(np.abs(np.asarray(frames, dtype=np.float64))))
+        raise ValueError(
+            f"the reconstruction overflowed (non-finite coefficients); the input's largest "
+            f"magnitude is {big:.3g}, far outside a sensor frame's range"
+        )
+    return out
 
 
 def _check_precision_threads(precision: str, threads: int) -> None:
