@@ -240,3 +240,27 @@ def test_save_refuses_links_and_special_files(tmp_path):
         m.save(tmp_path / "dir")
     m.save(p)  # a regular file is replaced
     assert nlwfs.Mvm.load(p).alpha == pytest.approx(m.alpha)
+
+
+def test_reconstruct_from_several_threads(tmp_path):
+    """Issue #27, item 5: 29-74 % of calls from 4 threads raised 'called concurrently on one
+    FastMvm'; now every call succeeds with the single-thread result."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    # The quick preset's size: big enough for calls to overlap (without the lock, 307 of 800
+    # calls failed in one run; the tiny test system's calls are too short to collide).
+    m = nlwfs.Mvm.calibrate(nlwfs.Simulator(nlwfs.Config.preset("quick")), seed=0, n_val=50)
+    p = tmp_path / "q.safetensors"
+    m.save(p)
+    for mvm in (m, nlwfs.Mvm.load(p, precision="int16-factored")):
+        rng = np.random.default_rng(0)
+        s = rng.normal(0, 0.1, (64, mvm.num_measurements)).astype(np.float32)
+        want = [mvm.reconstruct(x) for x in s]
+
+        def work(k, mvm=mvm, s=s):
+            return [mvm.reconstruct(s[(k + i) % 64]) for i in range(200)]
+
+        with ThreadPoolExecutor(4) as pool:
+            for k, got in enumerate(pool.map(work, range(4))):
+                for i, g in enumerate(got):
+                    np.testing.assert_array_equal(g, want[(k + i) % 64])

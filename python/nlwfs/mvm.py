@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import stat
+import threading
 from typing import Any
 
 import numpy as np
@@ -34,6 +35,9 @@ class Mvm:
     name = "MVM"
 
     def __init__(self, native: Any, config: Config, simulator: Simulator | None = None) -> None:
+        # Issue #27, item 5: from 4 threads, 29-74 % of calls raised "called concurrently on
+        # one FastMvm"; calls now take turns on this lock (uncontended: ~0.1 us).
+        self._lock = threading.Lock()
         self._m = native
         self.config = config
         self._sim = simulator
@@ -254,12 +258,20 @@ class Mvm:
         return self._sim
 
     def reconstruct(self, s: ArrayLike) -> NDArray[np.float32]:
-        """``c_hat = R s`` for one frame: a ``(n_meas,)`` vector or a ``(2, m, m)`` map."""
-        return self._m.apply(self._vectors(s, batch=False))[0]
+        """``c_hat = R s`` for one frame: a ``(n_meas,)`` vector or a ``(2, m, m)`` map.
+        Safe to call from several threads: calls on one ``Mvm`` take turns (its native
+        applier owns one set of scratch buffers); give each thread its own ``Mvm.load`` for
+        parallel calls."""
+        v = self._vectors(s, batch=False)
+        with self._lock:
+            return self._m.apply(v)[0]
 
     def reconstruct_batch(self, s: ArrayLike) -> NDArray[np.float32]:
-        """``c_hat`` ``(B, n_act)`` for ``(B, n_meas)`` vectors or ``(B, 2, m, m)`` maps."""
-        return self._m.apply(self._vectors(s, batch=True))
+        """``c_hat`` ``(B, n_act)`` for ``(B, n_meas)`` vectors or ``(B, 2, m, m)`` maps (thread
+        safe, as :meth:`reconstruct`)."""
+        v = self._vectors(s, batch=True)
+        with self._lock:
+            return self._m.apply(v)
 
     def _native_loop_reconstructor(self, config: Config) -> tuple[str, Any]:
         if config.sensor_hash() != self.config.sensor_hash():
