@@ -106,3 +106,28 @@ def test_summary_refuses_a_window_that_is_not_positive():
     for bad in (0, -5, 2.5, True):
         with pytest.raises(ValueError, match="last must be a positive integer"):
             r.summary(last=bad)
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, SystemExit, RuntimeError])
+def test_exceptions_from_a_python_reconstructor_pass_through(exc):
+    """Issue #27, item 7: KeyboardInterrupt or SystemExit raised inside a Python reconstructor
+    became a ValueError; the callable's own exception now comes out of closed_loop unchanged."""
+    cfg = nlwfs.Config.preset(
+        "quick",
+        pupil_pixels=32,
+        output_pixels=8,
+        actuators_across=4,
+        filter_halfwidth_lod=8,
+        iterations=5,
+    )
+    calls = []
+
+    def rec(s):
+        calls.append(1)
+        if len(calls) == 3:
+            raise exc("stop here")
+        return np.zeros(16, np.float32)
+
+    with pytest.raises(exc, match="stop here"):
+        nlwfs.closed_loop(cfg, rec, runs=1, seed=0)
+    assert len(calls) == 3

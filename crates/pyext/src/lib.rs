@@ -791,9 +791,12 @@ impl Reconstructor for MvmLoop {
 }
 
 /// A Python callable `f(map: (2, m, m) float32) -> (n_act,) float32` as a loop reconstructor.
+/// The exception it raises is kept in `raised`, so that `closed_loop` re-raises it as it was
+/// (a `KeyboardInterrupt` or `SystemExit` stays one; issue #27, item 7).
 struct PyReconstructor {
     f: Py<PyAny>,
     n_out: usize,
+    raised: Arc<Mutex<Option<PyErr>>>,
 }
 
 impl Reconstructor for PyReconstructor {
@@ -816,7 +819,13 @@ impl Reconstructor for PyReconstructor {
             out.copy_from_slice(v);
             Ok(())
         })
-        .map_err(|e| Error::value("reconstructor", format!("Python reconstructor failed: {e}")))
+        .map_err(|e| {
+            let msg = format!("Python reconstructor failed: {e}");
+            if let Ok(mut slot) = self.raised.lock() {
+                slot.get_or_insert(e);
+            }
+            Error::value("reconstructor", msg)
+        })
     }
 }
 
@@ -912,17 +921,29 @@ fn closed_loop_runs<'py>(
         }
         "python" => {
             let f = obj.ok_or_else(|| PyValueError::new_err("missing Python reconstructor"))?;
-            py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+            let raised: Arc<Mutex<Option<PyErr>>> = Arc::new(Mutex::new(None));
+            let res = py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
                 let sim = nlwfs_core::Simulator::new(&cfg)?;
                 let runner = LoopRunner::new(&sim, &cfg, photons)?;
                 (0..runs as u64)
                     .map(|r| {
                         let fr = Python::attach(|py| f.clone_ref(py));
-                        let mut rec = PyReconstructor { f: fr, n_out: no };
+                        let mut rec = PyReconstructor {
+                            f: fr,
+                            n_out: no,
+                            raised: Arc::clone(&raised),
+                        };
                         runner.run(&mut rec, seed, first_run + r)
                     })
                     .collect()
-            })
+            });
+            if res.is_err() {
+                // The callable's own exception, unchanged (KeyboardInterrupt stays one).
+                if let Some(e) = raised.lock().ok().and_then(|mut s| s.take()) {
+                    return Err(e);
+                }
+            }
+            res
         }
         other => {
             return Err(PyValueError::new_err(format!(
