@@ -131,3 +131,40 @@ def test_exceptions_from_a_python_reconstructor_pass_through(exc):
     with pytest.raises(exc, match="stop here"):
         nlwfs.closed_loop(cfg, rec, runs=1, seed=0)
     assert len(calls) == 3
+
+
+def test_ctrl_c_during_a_native_closed_loop_is_a_keyboard_interrupt(tmp_path):
+    """Issue #27, item 3: Ctrl-C during closed_loop (fresh process, Mvm.load then closed_loop)
+    became a PanicException ("Failed to access NumPy array API capsule") and was ignored until
+    the loop ended. Now a KeyboardInterrupt, raised after the batch of runs in flight."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = nlwfs.Config.preset("quick", iterations=400)
+    nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50).save(tmp_path / "m.safetensors")
+    script = f"""
+import sys, nlwfs
+cfg = nlwfs.Config.preset("quick", iterations=400)
+mvm = nlwfs.Mvm.load({str(tmp_path / "m.safetensors")!r})
+print("started", flush=True)
+try:
+    nlwfs.closed_loop(cfg, mvm, runs=40, seed=0, progress=False)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(7)
+print("finished", flush=True)
+"""
+    p = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    assert p.stdout.readline().strip() == "started"
+    time.sleep(0.5)
+    t0 = time.perf_counter()
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=120)
+    waited = time.perf_counter() - t0
+    assert "PanicException" not in err, err[-2000:]
+    assert p.returncode == 7 and "interrupted" in out, (p.returncode, out, err[-2000:])
+    assert waited < 20.0  # one batch of runs (40 runs take far longer)

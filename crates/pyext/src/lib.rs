@@ -952,6 +952,11 @@ fn closed_loop_runs<'py>(
         }
     }
     .map_err(to_py)?;
+    // A Ctrl-C that arrived while the runs computed without the GIL is raised here, as a
+    // KeyboardInterrupt, before any NumPy call: left pending, it broke NumPy's first C-API
+    // import in a fresh process into a PanicException (issue #27, item 3). `closed_loop` calls
+    // this per batch of runs, so the interrupt lands within one batch.
+    py.check_signals()?;
     let mut strehl = Vec::with_capacity(runs * iters);
     let mut rms = Vec::with_capacity(runs * iters);
     let mut clipped = Vec::with_capacity(runs);
