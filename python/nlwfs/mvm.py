@@ -109,7 +109,7 @@ class Mvm:
         native = _native.Mvm.from_interaction_matrix(
             arr, float(alpha), config.core_json(), str(precision)
         )
-        return cls(native, config)
+        return cls(native, config, sim)
 
     @classmethod
     def load(

@@ -176,12 +176,12 @@ class Reconstructor:
         if batch and a.shape[0] == 0:
             raise ValueError("empty batch")
         v = np.ascontiguousarray(a, dtype=np.float32)
-        if not np.all(np.isfinite(v)):
+        big = float(np.max(np.abs(v)))  # one pass: NaN/inf and the magnitude
+        if not np.isfinite(big):
             raise ValueError("frames contain NaN or infinite values")
         if not images:
             # Per-pixel normalised differences lie in [-1, 1]; 1e3 leaves room for data
             # normalised another way and catches values like 3e38 (issue #27, item 14).
-            big = float(np.max(np.abs(v)))
             if big > MAX_NORMALISED_DIFFERENCE:
                 raise ValueError(
                     f"frames hold normalised differences up to {big:.3g} in magnitude; they lie "

@@ -327,8 +327,8 @@ class ResidentData:
     """The training and validation split of a :class:`TrainingData` read once into memory.
 
     ``place`` is where the tensors live: the training device (``cuda``: batches gathered on the
-    GPU, no host traffic per step) or the host (``cpu``; with a CUDA ``device`` each batch is
-    copied from pinned memory). Reads go through ``data.read`` in blocks of
+    GPU, no host traffic per step) or the host (``cpu``; with a CUDA ``device`` each gathered
+    batch is pinned and copied asynchronously). Reads go through ``data.read`` in blocks of
     ``data.block_samples``, so the store is never asked for more than one block at a time;
     targets and ``<c^2>`` are computed per block as it arrives (on the GPU for a GPU place).
     """
@@ -355,10 +355,9 @@ class ResidentData:
         import torch
 
         d, n, m = self.data, self.data.n, self.data.num_modes
-        pin = self.place.type == "cpu" and self.device.type == "cuda"
-        x = torch.empty((idx.size, 2, n, n), dtype=torch.float32, device=self.place, pin_memory=pin)
-        t = torch.empty((idx.size, m), dtype=torch.float32, device=self.place, pin_memory=pin)
-        cp = torch.empty((idx.size,), dtype=torch.float32, device=self.place, pin_memory=pin)
+        x = torch.empty((idx.size, 2, n, n), dtype=torch.float32, device=self.place)
+        t = torch.empty((idx.size, m), dtype=torch.float32, device=self.place)
+        cp = torch.empty((idx.size,), dtype=torch.float32, device=self.place)
         r_t = None
         if d._r_map_t is not None and self.place.type != "cpu":
             r_t = torch.from_numpy(d._r_map_t).to(self.place)
@@ -384,10 +383,8 @@ class ResidentData:
             xb, tb, cb = x[rows], t[rows], cp[rows]
         else:  # an index tensor on self.place
             xb, tb, cb = x.index_select(0, rows), t.index_select(0, rows), cp.index_select(0, rows)
-        if self.place != self.device:
-            nb = self.device.type == "cuda"
-            xb = xb.pin_memory().to(self.device, non_blocking=nb) if nb else xb.to(self.device)
-            tb, cb = tb.to(self.device, non_blocking=nb), cb.to(self.device, non_blocking=nb)
+        if self.place != self.device:  # host-resident split, GPU training: via pinned memory
+            xb, tb, cb = (a.pin_memory().to(self.device, non_blocking=True) for a in (xb, tb, cb))
         return TensorBatch(xb, tb, cb, global_size)
 
     def num_train_batches(self, batch_size: int) -> int:

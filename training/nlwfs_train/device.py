@@ -27,6 +27,7 @@ __all__ = [
     "cpu_native_bf16",
     "dist_from_env",
     "init_distributed",
+    "parse_device",
     "resolve_device",
     "resolve_precision",
 ]
@@ -59,32 +60,36 @@ def cpu_native_bf16() -> bool:
     return False
 
 
+def parse_device(spec: str | torch.device | None) -> tuple[str, int | None]:
+    """``(kind, index)`` of a device string (``auto``, ``cpu``, ``cuda``, ``cuda:N``), without
+    asking whether it exists; ``ValueError`` for anything else."""
+    s = "auto" if spec is None else str(spec).strip().lower()
+    if s in ("auto", "cpu", "cuda"):
+        return s, None
+    if s.startswith("cuda:") and s[5:].isdigit():
+        return "cuda", int(s[5:])
+    raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {spec!r}")
+
+
 def resolve_device(spec: str | torch.device | None = "auto", local_rank: int = 0) -> torch.device:
     """A ``torch.device`` from ``auto``/``cpu``/``cuda``/``cuda:N``; ``ValueError`` when CUDA
     is asked for and not there, or the index is out of range."""
-    s = "auto" if spec is None else str(spec).strip().lower()
-    if s == "auto":
-        s = "cuda" if torch.cuda.is_available() else "cpu"
-    if s == "cpu":
+    kind, index = parse_device(spec)
+    if kind == "auto":
+        kind = "cuda" if torch.cuda.is_available() else "cpu"
+    if kind == "cpu":
         return torch.device("cpu")
-    if s == "cuda" or s.startswith("cuda:"):
-        if not torch.cuda.is_available():
-            raise ValueError(
-                f"device {spec!r}: torch {torch.__version__} sees no CUDA GPU "
-                f"(torch.version.cuda = {torch.version.cuda}); use --device cpu or auto"
-            )
-        count = torch.cuda.device_count()
-        if s == "cuda":
-            index = int(local_rank) % count
-        else:
-            try:
-                index = int(s.split(":", 1)[1])
-            except ValueError:
-                raise ValueError(f"device {spec!r}: expected cuda:N with an integer N") from None
-        if not 0 <= index < count:
-            raise ValueError(f"device {spec!r}: only {count} CUDA device(s) (0..{count - 1})")
-        return torch.device("cuda", index)
-    raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {spec!r}")
+    if not torch.cuda.is_available():
+        raise ValueError(
+            f"device {spec!r}: torch {torch.__version__} sees no CUDA GPU "
+            f"(torch.version.cuda = {torch.version.cuda}); use --device cpu or auto"
+        )
+    count = torch.cuda.device_count()
+    if index is None:
+        index = int(local_rank) % count
+    if not 0 <= index < count:
+        raise ValueError(f"device {spec!r}: only {count} CUDA device(s) (0..{count - 1})")
+    return torch.device("cuda", index)
 
 
 def resolve_precision(spec: str, device: torch.device, warn: bool = True) -> str:

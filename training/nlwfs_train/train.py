@@ -32,13 +32,16 @@ from .data import (
     ResidentData,
     TensorBatch,
     TrainingData,
+    _share,
     available_memory,
 )
 from .device import (
+    PRECISIONS,
     Dist,
     autocast_dtype,
     dist_from_env,
     init_distributed,
+    parse_device,
     resolve_device,
     resolve_precision,
 )
@@ -135,29 +138,17 @@ class TrainConfig:
             raise ValueError(f"l1 must be >= 0, got {self.l1}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
-        from .device import PRECISIONS
-
         if str(self.precision).lower() not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.in_memory not in IN_MEMORY:
             raise ValueError(f"in_memory must be one of {IN_MEMORY}, got {self.in_memory!r}")
-        resolve_device_spec(self.device)
+        parse_device(self.device)  # availability is checked when training starts
         if self.compile is True:
             self.compile = "default"
         elif self.compile is False or self.compile is None:
             self.compile = ""
         if self.compile not in COMPILE_MODES:
             raise ValueError(f"compile must be one of {COMPILE_MODES}, got {self.compile!r}")
-
-
-def resolve_device_spec(spec: str) -> None:
-    """Refuse a malformed device string early (availability is checked when training starts)."""
-    s = str(spec).strip().lower()
-    if s in ("auto", "cpu", "cuda"):
-        return
-    if s.startswith("cuda:") and s[5:].isdigit():
-        return
-    raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {spec!r}")
 
 
 class NonFiniteLossError(RuntimeError):
@@ -392,8 +383,7 @@ class _Stepper:
         if self.dist.active:
             import torch.distributed as td
 
-            per = torch.mean(torch.square(pred.float() - b.target.float()), dim=1)
-            local = torch.sum(per / (b.c_power.float() + cfg.eps))
+            local = relative_loss(pred, b.target, b.c_power, cfg.eps) * b.size  # the sum
             g = b.global_size or b.size
             j = local * (self.dist.world / g)
             j_log = local.detach().clone()
@@ -491,11 +481,8 @@ def _choose_residence(
     need = data.resident_bytes()
     if cfg.in_memory == "off":
         return None
-    if device.type == "cuda":
-        free, _total = torch.cuda.mem_get_info(device)
-        if cfg.in_memory == "on" or need <= 0.5 * free:
-            if need <= 0.5 * free:
-                return device
+    if device.type == "cuda" and need <= 0.5 * torch.cuda.mem_get_info(device)[0]:
+        return device
     avail = available_memory()
     if cfg.in_memory == "on" or avail is None or need <= 0.5 * avail:
         return torch.device("cpu")
@@ -514,17 +501,11 @@ def _stream_batches(
         if dist.active:
             if total < dist.world:
                 return
-            lo, hi = _share_rows(total, dist.rank, dist.world)
+            lo, hi = _share(total, dist.rank, dist.world)
             b = Batch(b.x[lo:hi], b.target[lo:hi], b.c_power[lo:hi])
         tb = _as_tensor_batch(b, device)
         tb.global_size = total
         yield tb
-
-
-def _share_rows(n: int, rank: int, world: int) -> tuple[int, int]:
-    from .data import _share
-
-    return _share(n, rank, world)
 
 
 def train(
