@@ -36,7 +36,8 @@ class Mvm:
 
     def __init__(self, native: Any, config: Config, simulator: Simulator | None = None) -> None:
         # Issue #27, item 5: from 4 threads, 29-74 % of calls raised "called concurrently on
-        # one FastMvm"; calls now take turns on this lock (uncontended: ~0.1 us).
+        # one FastMvm"; calls now take turns on this lock (uncontended: 0.25 us on an AMD EPYC
+        # Zen 3, timeit).
         self._lock = threading.Lock()
         self._m = native
         self.config = config

@@ -333,7 +333,7 @@ PLANS: dict[str, Plan] = {
         eps=0.1,
         # precision "auto": bf16 autocast only where the hardware has bf16 units (AMX,
         # AVX-512-BF16, CUDA; the step cost above was measured in bf16 on AMX); elsewhere
-        # PyTorch emulates it: 1,430 against 127 ms per step in fp32 on an AMD Zen 3
+        # PyTorch emulates it: 785 against 98 ms per step in fp32 on an AMD EPYC Zen 3, avx2
         # (`python -m nlwfs_train.bench --preset quick --threads 2 --batches 10`, 2026-12-22).
         runs=10,
         iterations=600,

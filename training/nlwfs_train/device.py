@@ -5,7 +5,7 @@ that hardware computes natively, and the process group of a ``torchrun`` launch.
   GPU, else the CPU. Under ``torchrun`` a bare ``cuda`` means ``cuda:LOCAL_RANK``.
 - ``resolve_precision("auto" | "fp32" | "bf16" | "fp16", device)``: ``auto`` is bf16 on CUDA
   GPUs that support it and on CPUs with bf16 units (AMX-BF16, AVX-512-BF16), fp32 elsewhere.
-  PyTorch emulates bf16 on other CPUs: forcing it there warns (11x slower per step on an AMD
+  PyTorch emulates bf16 on other CPUs: forcing it there warns (8x slower per step on an AMD
   Zen 3, measured). fp16 (with a gradient scaler) is CUDA only.
 - ``Dist``: rank, world size and local rank of this process (1 process when not launched by
   ``torchrun``); ``init_distributed`` opens the NCCL (CUDA) or gloo (CPU) process group.
@@ -34,10 +34,11 @@ __all__ = [
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
-#: Measured on a 2-core AMD EPYC Zen 3 (no bf16 units), 2026-12-22: one training step of 64 at
-#: the quick size, bf16 autocast against fp32 (`python -m nlwfs_train.bench --preset quick`).
+#: Measured on a 2-core AMD EPYC Zen 3 (no bf16 units, avx2 tier), 2026-12-22: one training
+#: step of 64 at the quick size, bf16 autocast against fp32, 2 threads
+#: (`python -m nlwfs_train.bench --preset quick --threads 2 --batches 10`).
 BF16_CPU_SLOWDOWN = (
-    "bf16 autocast took 1,430 ms per step against 127 ms in fp32 (11x) on an AMD Zen 3"
+    "bf16 autocast took 785 ms per step against 98 ms in fp32 (8x) on an AMD EPYC Zen 3"
 )
 
 

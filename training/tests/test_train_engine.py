@@ -70,7 +70,7 @@ def test_precision_by_hardware_on_the_cpu(monkeypatch, native):
     slow = [x for x in w if "emulates" in str(x.message)]
     assert bool(slow) == (not native)
     if slow:
-        assert "1,430 ms" in str(slow[0].message)  # the measured slowdown is quoted
+        assert devmod.BF16_CPU_SLOWDOWN in str(slow[0].message)  # the measured slowdown
 
 
 def test_dist_environment(monkeypatch):
