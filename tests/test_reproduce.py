@@ -41,6 +41,7 @@ def tiny_plan(**changes: object) -> R.Plan:
         scan_runs=2,
         fig7_conditions=((20.0, 5.0),),
         fig7_photons=(1e4, 1e6),
+        fitting_screens=4,
     )
     return p.replace(**changes) if changes else p
 
@@ -276,13 +277,14 @@ def test_force_redoes_the_stage_and_downstream(chain: tuple[Path, R.RunResult, f
         "mvm": "skipped",
         "train": "skipped",
         "fig5": "skipped",
+        "fitting": "skipped",
         "alpha_scan": "ran",
         "table2": "ran",
         "fig7": "ran",
         "report": "ran",
     }
     after = stamps(out)
-    for s in ("dataset", "mvm", "train", "fig5"):
+    for s in ("dataset", "mvm", "train", "fig5", "fitting"):
         assert after[s] == before[s]
     for s in ("alpha_scan", "table2", "fig7", "report"):
         assert after[s]["run_id"] != before[s]["run_id"]
@@ -425,3 +427,103 @@ def test_plan_settings_from_the_command_line() -> None:
     ]:
         with pytest.raises(ValueError, match=msg):
             p.with_setting(bad)
+
+
+# -- shipped models (nlwfs.shipped, --models) ----------------------------------------------------
+@needs_training
+def test_fitting_stage_reports_every_model(chain: tuple[Path, R.RunResult, float]) -> None:
+    out, _res, _ = chain
+    rows = json.loads((out / "fitting" / "results.json").read_text())["rows"]
+    assert {r["reconstructor"] for r in rows} == {R.MVM, R.CNN, R.CNN_MVM}
+    assert {r["r0_cm"] for r in rows} == {float("inf"), 40.0, 20.0, 10.0}
+    assert all(r["screens"] == tiny_plan().fitting_screens for r in rows)
+    report = (out / "report.md").read_text()
+    assert "## Fitting-error test (loop safety)" in report and "Fitting-error test: " in report
+    assert len((out / "csv" / "fitting.csv").read_text().splitlines()) == 1 + len(rows)
+    results = json.loads((out / "results.json").read_text())
+    assert len(results["fitting_check"]["rows"]) == 2 * 3  # CNN, CNN+MVM x 3 r0
+
+
+@needs_training
+def test_shipped_models_replace_training(
+    chain: tuple[Path, R.RunResult, float], tmp_path: Path
+) -> None:
+    from nlwfs import shipped
+
+    out, _res, _ = chain
+    models = sorted((out / "models").glob("*.safetensors"))
+    assert len(models) == 2
+    folder = tmp_path / "shipped"
+    man = shipped.pack(models, folder, preset="quick", trained_on="test machine")
+    assert {(e["beta"], e["mode"]) for e in man["models"]} == {("1/3", "cnn"), ("1/3", "cnn+mvm")}
+    assert all(e["history"] and (folder / e["history"]).is_file() for e in man["models"])
+    assert shipped.load_manifest(folder)["folder"] == str(folder)
+
+    # A fresh run with --models: nothing is trained, the models are the shipped bytes.
+    run2 = tmp_path / "run2"
+    logs: list[str] = []
+    plan = tiny_plan(models=str(folder))
+    t0 = time.perf_counter()
+    res = R.run(plan, run2, stages=["train"], progress=False, log=logs.append)
+    assert res.status["train"] == "ran"
+    assert time.perf_counter() - t0 < 60
+    assert not list((run2 / "models").glob("*.log")), "something was trained"
+    for m in models:
+        assert (run2 / "models" / m.name).read_bytes() == m.read_bytes()
+    # The run's Table 2 with the shipped models equals the training run's (same bits in, same
+    # seeds): the CNN+MVM rows of both.
+    only = tiny_plan(models=str(folder), modes=("cnn+mvm",))
+    res = R.run(only, tmp_path / "run5", progress=False, log=lambda s: None)
+    t2a = json.loads((tmp_path / "run5" / "table2" / "results.json").read_text())["rows"]
+    t2b = json.loads((out / "table2" / "results.json").read_text())["rows"]
+    assert {r["reconstructor"] for r in t2a} == {R.MVM, R.MVM_TUNED, R.CNN_MVM}
+    pick = {(r["r0_cm"], r["reconstructor"]): r["strehl_mean_pct"] for r in t2b}
+    for r in t2a:
+        assert r["strehl_mean_pct"] == pick[(r["r0_cm"], r["reconstructor"])]
+    report = (tmp_path / "run5" / "report.md").read_text()
+    assert "n/a (not run)" in report  # the CNN-alone claim
+    done = json.loads((run2 / "models" / "b1-3_cnn_mvm.done.json").read_text())
+    assert done["shipped"] == str(folder) and done["trained_on"] == "test machine"
+    assert done["epochs"] == 2 and done["val_J"]
+    assert any("shipped model" in line for line in logs)
+
+    # Another MVM (here another alpha) under the same config: the cnn+mvm model is refused.
+    run3 = tmp_path / "run3"
+    R.run(plan, run3, stages=["mvm"], progress=False, log=lambda s: None)
+    mvm_file = run3 / "mvm" / "b1-3.safetensors"
+    base = nlwfs.Mvm.load(mvm_file)
+    mvm_file.unlink()
+    nlwfs.Mvm.from_interaction_matrix(base.interaction_matrix, base.alpha * 10, base.config).save(
+        mvm_file
+    )
+    with pytest.raises(shipped.ShippedModelError, match="MVM with matrix SHA-256"):
+        R.run(plan, run3, stages=["train"], progress=False, log=lambda s: None)
+    # Another config: refused by hash.
+    other = plan.replace(config_overrides={**plan.config_overrides, "photons": 5e5})
+    with pytest.raises(shipped.ShippedModelError, match="trained for config"):
+        R.run(other, tmp_path / "run4", stages=["train"], progress=False, log=lambda s: None)
+    # A damaged file is named.
+    f = folder / "b1-3_cnn.safetensors"
+    data = bytearray(f.read_bytes())
+    data[-1] ^= 0xFF
+    f.write_bytes(bytes(data))
+    with pytest.raises(shipped.ShippedModelError, match="b1-3_cnn.safetensors: SHA-256"):
+        shipped.load_manifest(folder)
+
+
+def test_models_folder_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from nlwfs import shipped
+    from nlwfs.cli import main
+
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        shipped.load_manifest(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="no manifest.json"):
+        shipped.load_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text('{"format": "other"}')
+    with pytest.raises(ValueError, match="not an nlwfs models manifest"):
+        shipped.load_manifest(tmp_path)
+    (tmp_path / "x.safetensors").write_bytes(b"\x00" * 16)
+    with pytest.raises(ValueError, match="not a safetensors file"):
+        shipped.model_metadata(tmp_path / "x.safetensors")
+    assert main(["reproduce", "--models", str(tmp_path / "nope"), "--stages", "mvm"]) == 2
+    assert "models folder" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""Command line: ``nlwfs presets | simulate | dataset ... | train ... | reproduce``."""
+"""Command line: ``nlwfs presets | simulate | dataset ... | train ... | reproduce | models``."""
 
 from __future__ import annotations
 
@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     # Subcommands provided by other modules register themselves here.
-    for mod in ("dataset", "reproduce"):
+    for mod in ("dataset", "reproduce", "shipped"):
         try:
             m = __import__(f"nlwfs.{mod}", fromlist=["add_cli"])
         except ImportError:

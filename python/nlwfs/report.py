@@ -28,7 +28,7 @@ import math
 import os
 import platform
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -117,7 +117,7 @@ def check_findings(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 "id": f"cnn_mvm_ge_{'mvm' if ref == MVM else 'tuned_mvm'}",
                 "claim": f"CNN+MVM >= {ref} in every Table 2 condition (within the run-to-run "
                 "spread)",
-                "pass": bool(det) and all(c["pass"] for c in det),
+                "pass": _verdict(det),
                 "details": det,
             }
         )
@@ -132,7 +132,7 @@ def check_findings(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 "id": f"cnn_mvm_gt_{'mvm' if ref == MVM else 'tuned_mvm'}_bad_seeing",
                 "claim": f"CNN+MVM clearly higher than {ref} at r0 <= 10 cm with wind (gain > "
                 "run-to-run spread)",
-                "pass": bool(det) and all(c["pass"] for c in det),
+                "pass": _verdict(det),
                 "details": det,
             }
         )
@@ -143,15 +143,25 @@ def check_findings(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         {
             "id": "cnn_lt_mvm_good_seeing",
             "claim": "CNN alone below MVM at good seeing (r0 = 20 cm)",
-            "pass": bool(det) and all(c["pass"] for c in det),
+            "pass": _verdict(det),
             "details": det,
         }
     )
     # Order as in the issue: 1 (paper alpha), 2 (paper alpha), 3; then the tuned variants.
     order = [0, 2, 4, 1, 3]
     claims = [claims[i] for i in order]
-    main = [c for c in claims if "tuned" not in c["id"]]
-    return {"claims": claims, "pass": all(c["pass"] for c in main)}
+    main = [c for c in claims if "tuned" not in c["id"] and c["pass"] is not None]
+    return {"claims": claims, "pass": bool(main) and all(c["pass"] for c in main)}
+
+
+def _verdict(details: Sequence[dict[str, Any]]) -> bool | None:
+    """A claim holds when it holds in every condition; None when no condition could be checked
+    (e.g. the CNN alone was not trained: ``Plan.modes``)."""
+    return all(d["pass"] for d in details) if details else None
+
+
+def _verdict_s(v: bool | None) -> str:
+    return "n/a (not run)" if v is None else "PASS" if v else "FAIL"
 
 
 # -- CSV / JSON -------------------------------------------------------------------------------
@@ -340,16 +350,18 @@ def _alpha_plot(rows: Sequence[dict[str, Any]], path: Path) -> None:
 
 
 def _training_plot(train: dict[str, Any], path: Path) -> None:
-    fig = _figure(8, 3.8)
-    for k, mode in enumerate(("cnn", "cnn+mvm")):
-        ax = fig.add_subplot(1, 2, k + 1)
+    modes = [m for m in ("cnn", "cnn+mvm") if any(i.get("mode") == m for i in train.values())]
+    fig = _figure(4 * len(modes) or 4, 3.8)
+    for k, mode in enumerate(modes):
+        ax = fig.add_subplot(1, len(modes), k + 1)
         for _key, info in sorted(train.items()):
             if info.get("mode") != mode or not info.get("val_J"):
                 continue
             ep = np.arange(1, len(info["val_J"]) + 1)
             (ln,) = ax.plot(ep, info["val_J"], "o-", ms=3, label=f"beta {info['beta']}")
             ax.axhline(info["baseline_J"], color=ln.get_color(), ls="--", lw=0.8)
-        ax.set_title(f"{mode}: validation J (dashed: {'MVM alone' if k else 'zero output'})")
+        base = "MVM alone" if mode == "cnn+mvm" else "zero output"
+        ax.set_title(f"{mode}: validation J (dashed: {base})")
         ax.set_xlabel("epoch")
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
@@ -359,6 +371,80 @@ def _training_plot(train: dict[str, Any], path: Path) -> None:
 
 
 # -- machine ----------------------------------------------------------------------------------
+#: The fitting-error target (issue #21): a model's response at most this many times the MVM's.
+FITTING_MAX_RATIO = 2.0
+
+
+def check_fitting(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Each model's fitting-error response against the MVM's at the same beta and r0 (rows of
+    ``nlwfs.fitting.fitting_error_response`` with ``beta`` and ``r0_cm``; the noise-only rows,
+    ``r0_cm = inf``, are not judged). Passes when every ratio is at most
+    :data:`FITTING_MAX_RATIO`."""
+    mvm = {
+        (r["beta"], float(r["r0_cm"])): r["response_rms_rad"]
+        for r in rows
+        if r["reconstructor"] == MVM
+    }
+    out = []
+    for r in rows:
+        key = (r["beta"], float(r["r0_cm"]))
+        if r["reconstructor"] == MVM or not math.isfinite(key[1]) or key not in mvm:
+            continue
+        ratio = r["response_rms_rad"] / max(mvm[key], 1e-12)
+        out.append(
+            {
+                "beta": r["beta"],
+                "r0_cm": key[1],
+                "reconstructor": r["reconstructor"],
+                "ratio": ratio,
+                "pass": ratio <= FITTING_MAX_RATIO,
+            }
+        )
+    return {
+        "rows": out,
+        "pass": bool(out) and all(o["pass"] for o in out),
+        "worst_ratio": max((o["ratio"] for o in out), default=float("nan")),
+        "max_ratio": FITTING_MAX_RATIO,
+    }
+
+
+def _fitting_section(add: Callable[[str], None], rows: list, check: dict, plan: Plan) -> None:
+    add("## Fitting-error test (loop safety)\n")
+    add(
+        f"DM-space response (phase RMS of DM(c_hat) over the pupil, piston removed, rad) to "
+        f"pure fitting error: {plan.fitting_screens} von Karman screens per r0 with everything "
+        "the DM can fit removed (`nlwfs.fitting.fitting_error_response`), sensed with a flat DM "
+        "and the configured photon noise. The right answer is zero; the row `flat` is the "
+        "noise-only response. Every closed-loop residual carries this error, so a model that "
+        f"answers it strongly feeds the loop a spurious command. Target: at most "
+        f"{FITTING_MAX_RATIO:g}x the MVM's response.\n"
+    )
+    ratios = {(o["beta"], o["r0_cm"], o["reconstructor"]): o for o in check["rows"]}
+    recs = [x for x in (MVM, CNN, CNN_MVM) if any(r["reconstructor"] == x for r in rows)]
+    for b in sorted({r["beta"] for r in rows}, key=_beta_value):
+        add(f"beta = {b}\n")
+        head = " | ".join(f"{x} (rad)" for x in recs)
+        add(f"| r0 (cm) | fitting error (rad) | {head} | ratios to MVM |")
+        add("|---|---|" + "---|" * len(recs) + "---|")
+        for r0 in sorted({float(r["r0_cm"]) for r in rows if r["beta"] == b}, reverse=True):
+            sel = {
+                r["reconstructor"]: r for r in rows if r["beta"] == b and float(r["r0_cm"]) == r0
+            }
+            fit = next(iter(sel.values()))["fitting_phase_rms_rad"]
+            vals = " | ".join(
+                f"{sel[x]['response_rms_rad']:.3f}" if x in sel else "-" for x in recs
+            )
+            rat = ", ".join(
+                f"{x} {ratios[(b, r0, x)]['ratio']:.2f}x"
+                + ("" if ratios[(b, r0, x)]["pass"] else " **FAIL**")
+                for x in recs
+                if (b, r0, x) in ratios
+            )
+            label = "flat" if not math.isfinite(r0) else f"{r0:g}"
+            add(f"| {label} | {fit:.3f} | {vals} | {rat or '-'} |")
+        add("")
+
+
 def machine_info() -> dict[str, Any]:
     """CPU model, cores, memory, OS, Python and nlwfs versions of this machine."""
     from . import __version__
@@ -410,6 +496,8 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
     out = Path(out)
     cfg = plan.base_config()
     fig5 = (_read_json(out / "fig5" / "results.json") or {}).get("rows", [])
+    fitting = (_read_json(out / "fitting" / "results.json") or {}).get("rows", [])
+    fit_check = check_fitting(fitting)
     scan = _read_json(out / "alpha_scan" / "results.json") or {"rows": [], "best": {}}
     t2 = (_read_json(out / "table2" / "results.json") or {}).get("rows", [])
     f7 = (_read_json(out / "fig7" / "results.json") or {}).get("rows", [])
@@ -466,6 +554,20 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
         "per_run_pct",
     ]
     _write_csv(csvd / "table2.csv", t2, loop_cols)
+    _write_csv(
+        csvd / "fitting.csv",
+        fitting,
+        [
+            "beta",
+            "r0_cm",
+            "reconstructor",
+            "screens",
+            "fitting_phase_rms_rad",
+            "response_rms_rad",
+            "response_std_rad",
+            "response_max_rad",
+        ],
+    )
     _write_csv(csvd / "fig7.csv", f7_all, loop_cols)
     _write_csv(
         csvd / "alpha_scan.csv",
@@ -566,6 +668,8 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
         "mvm": mvms,
         "training": train,
         "fig5": fig5,
+        "fitting": fitting,
+        "fitting_check": fit_check,
         "alpha_scan": scan,
         "table2": t2,
         "fig7": f7_all,
@@ -575,7 +679,21 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
     }
     atomic_write_json(out / "results.json", results)
     md = _markdown(
-        plan, cfg, machine, timings, mvms, train, fig5, scan, t2, f7_all, findings, figs, backends
+        plan,
+        cfg,
+        machine,
+        timings,
+        mvms,
+        train,
+        fig5,
+        scan,
+        t2,
+        f7_all,
+        findings,
+        figs,
+        backends,
+        fitting,
+        fit_check,
     )
     atomic_write_bytes(out / "report.md", md.encode())
     return {
@@ -585,6 +703,7 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
                 {"id": c["id"], "claim": c["claim"], "pass": c["pass"]} for c in findings["claims"]
             ],
         },
+        "fitting": {"pass": fit_check["pass"], "worst_ratio": fit_check["worst_ratio"]},
         "figures": [f for f, _ in figs],
     }
 
@@ -603,6 +722,8 @@ def _markdown(
     findings: dict[str, Any],
     figs: list[tuple[str, str]],
     backends: list[str],
+    fitting: list[dict[str, Any]] | None = None,
+    fit_check: dict[str, Any] | None = None,
 ) -> str:
     L: list[str] = []
     add = L.append
@@ -610,6 +731,13 @@ def _markdown(
     add(f"Plan: {plan.description}.\n")
     verdict = "PASS" if findings.get("pass") else "FAIL"
     add(f"**Findings: {verdict}** (details in [Findings](#findings)).\n")
+    if fit_check and fit_check.get("rows"):
+        fv = "PASS" if fit_check["pass"] else "FAIL"
+        add(
+            f"**Fitting-error test: {fv}**: every model's response to turbulence the DM cannot "
+            f"fit is at most {FITTING_MAX_RATIO:g}x the MVM's (worst "
+            f"{fit_check['worst_ratio']:.2f}x; see [the test](#fitting-error-test-loop-safety)).\n"
+        )
     if "numpy" in backends:
         add(
             "> Note: the CNN ran on the numpy fallback (`nlwfs.Reconstructor` was not available); "
@@ -722,6 +850,9 @@ def _markdown(
                     + " |"
                 )
             add("")
+
+    if fitting:
+        _fitting_section(add, fitting, fit_check or check_fitting(fitting), plan)
 
     if t2:
         add("## Table 2: closed-loop Strehl (%)\n")
@@ -854,7 +985,7 @@ def _markdown(
         "difference (same atmospheres for every reconstructor) is given for reference.\n"
     )
     for c in findings.get("claims", []):
-        add(f"- **{'PASS' if c['pass'] else 'FAIL'}**: {c['claim']}")
+        add(f"- **{_verdict_s(c['pass'])}**: {c['claim']}")
         bad = [d for d in c["details"] if not d["pass"]]
         shown = bad if bad else c["details"][:0]
         for d in shown:
@@ -894,13 +1025,14 @@ def _closing_note(findings: dict[str, Any], plan: Plan) -> str:
     claims = findings.get("claims", [])
     if not claims:
         return "No Table 2 results: the findings could not be checked."
-    main = [c for c in claims if "tuned" not in c["id"]]
+    main = [c for c in claims if "tuned" not in c["id"] and c["pass"] is not None]
     failed = [c for c in main if not c["pass"]]
-    tuned_failed = [c for c in claims if "tuned" in c["id"] and not c["pass"]]
+    tuned_failed = [c for c in claims if "tuned" in c["id"] and c["pass"] is False]
     parts = []
     if not failed:
+        n = "three" if len(main) == 3 else f"{len(main)} checked"
         parts.append(
-            "The three findings of the paper hold at this scale against the paper-rule MVM."
+            f"The {n} findings of the paper hold at this scale against the paper-rule MVM."
         )
     else:
         parts.append(

@@ -153,11 +153,21 @@ class Plan:
     #: a time), else the CPU (one model per core). A runtime choice, not part of the cache key.
     device: str = "auto"
     train_seed: int = 0
+    #: Which models to train per beta (a subset of ``("cnn", "cnn+mvm")``); the stages after
+    #: training evaluate only these.
+    modes: tuple[str, ...] = ("cnn", "cnn+mvm")
+    #: A folder of shipped models (``nlwfs.shipped``: ``manifest.json`` + exports): the models it
+    #: holds for this run's configs and MVMs are used instead of trained (``--models DIR``).
+    models: str | None = None
     # Stage fig5.
     fig5_betas: tuple[float, ...] = (0.0, 1 / 3, 1.0)
     fig5_rms: tuple[float, ...] = (0.01, 0.02, 0.05, 0.1, 0.2, 0.4, 0.7, 1.0, 1.5, 2.0, 3.0)
     fig5_wavefronts: int = 50
     fig5_seed: int = 5
+    # Stage fitting: the DM-space response to pure fitting error (nlwfs.fitting), per model.
+    fitting_r0_cm: tuple[float, ...] = (40.0, 20.0, 10.0)
+    fitting_screens: int = 16
+    fitting_seed: int = 7
     # Stages alpha_scan / table2 / fig7: closed loop.
     table2_betas: tuple[float, ...] = (1 / 3, 1.0)
     r0_cm: tuple[float, ...] = (20.0, 10.0, 6.7)
@@ -176,6 +186,12 @@ class Plan:
     fig7_photons: tuple[float, ...] = (1e3, 1e4, 1e5, 1e6, 1e7)
     #: Measured cost constants on the reference machine (see :meth:`estimate_s`).
     costs: dict[str, float] = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        modes = tuple(self.modes)
+        if not modes or len(set(modes)) != len(modes) or not set(modes) <= {"cnn", "cnn+mvm"}:
+            raise ValueError(f"plan modes must be distinct entries of cnn, cnn+mvm, got {modes}")
+        object.__setattr__(self, "modes", tuple(m for m in ("cnn", "cnn+mvm") if m in modes))
 
     def replace(self, **changes: Any) -> Plan:
         """A copy with some entries changed."""
@@ -259,7 +275,7 @@ class Plan:
         nb = len(self.betas)
         n_val = round(0.2 * self.samples)
         n_train = self.samples - n_val
-        models = 2 * nb
+        models = len(self.modes) * nb
         rounds = math.ceil(models / cores)
         epoch = (n_train / self.batch_size) * c.get("step_ms", 0) + (n_val / 256) * c.get(
             "val_ms", 0
@@ -277,6 +293,12 @@ class Plan:
             "mvm": (nb + len(self.fig7_photons)) * c.get("mvm_cal_s", 0),
             "train": rounds * self.epochs * epoch / 1e3 * c.get("train_contention", 1.0),
             "fig5": fig5 * 3 * c.get("fig5_ms", 0) / 1e3,
+            "fitting": nb
+            * (len(self.fitting_r0_cm) + 1)
+            * self.fitting_screens
+            * 3
+            * c.get("fig5_ms", 0)
+            / 1e3,
             "alpha_scan": scan / 1e3 / cores,
             "table2": t2 / 1e3 / cores,
             "fig7": f7 / 1e3 / cores,
@@ -369,7 +391,7 @@ def describe_plan(preset: str) -> list[str]:
         f"    reproduce: {p.description}",
         f"      dataset {p.samples} samples/beta for beta {_betas(p.betas)}; train {p.epochs} "
         f"epochs (lr x0.5 every {p.lr_step}), batch {p.batch_size}, eps {p.eps:g}"
-        f", precision {p.precision}, device {p.device}; 6 models",
+        f", precision {p.precision}, device {p.device}; {len(p.betas) * len(p.modes)} models",
         f"      fig5 {len(p.fig5_rms)} RMS levels x {p.fig5_wavefronts} wavefronts; table2 "
         f"{len(p.conditions())} conditions x {p.runs} runs x {p.iterations} iterations (last "
         f"{p.last}); alpha scan {len(p.alpha_factors)} factors x {p.scan_runs} runs; fig7 "
@@ -390,9 +412,10 @@ def _gpu_estimate(p: Plan) -> str:
     for this network) and the simulations on its 16 cores."""
     est = p.estimate_s(cores=16)
     cpu = sum(v for k, v in est.items() if k != "train")
-    train = 6 * 2 * 3600 / 20  # ~6 min per model
+    n = len(p.betas) * len(p.modes)
+    train = n * 2 * 3600 / 20  # ~6 min per model
     return (
-        f"~{_fmt_s(train + cpu)} (training ~{_fmt_s(train)} for 6 models with nlwfs_train on "
+        f"~{_fmt_s(train + cpu)} (training ~{_fmt_s(train)} for {n} models with nlwfs_train on "
         f"CUDA, --device auto; simulation {_fmt_s(cpu)} on 16 cores; not yet measured on a "
         "GPU: benchmarks/train_throughput.py measures it)"
     )
@@ -771,6 +794,26 @@ def fig5_task(task: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def fitting_task(task: dict[str, Any]) -> dict[str, Any]:
+    """The fitting-error test for one beta (:func:`nlwfs.fitting.fitting_error_response`) of
+    every reconstructor in ``task["recs"]`` (label -> spec)."""
+    from .fitting import fitting_error_response
+
+    cfg = Config.from_json(task["config"])
+    recs = {k: load_reconstructor(v) for k, v in task["recs"].items()}
+    rows = fitting_error_response(
+        cfg,
+        recs,
+        r0_m=[r / 100.0 for r in task["r0_cm"]],
+        screens=int(task["screens"]),
+        seed=int(task["seed"]),
+    )
+    for r in rows:
+        r["beta"] = task["beta"]
+        r["r0_cm"] = r.pop("r0_m") * 100.0
+    return {"beta": task["beta"], "rows": rows}
+
+
 def _worker_init(threads: int) -> None:
     # Before the first use of the Rust thread pool: `threads` rayon threads per worker process.
     os.environ["RAYON_NUM_THREADS"] = str(max(1, int(threads)))
@@ -1045,7 +1088,7 @@ def stage_train(ctx: Context) -> dict[str, Any]:
     _check_training_available()
     p = ctx.plan
     gpus = _cuda_devices(p.device)
-    jobs = [(b, m) for b in p.betas for m in MODES]
+    jobs = [(b, m) for b in p.betas for m in p.modes]
     done_info: dict[str, Any] = {}
     todo = []
     for b, m in jobs:
@@ -1055,6 +1098,8 @@ def stage_train(ctx: Context) -> dict[str, Any]:
             done_info[f"{beta_label(b)}/{m}"] = info
         else:
             todo.append((b, m))
+    if p.models is not None:
+        todo = _use_shipped(ctx, todo, done_info)
     slots = gpus or ["cpu"] * _cores()
     parallel = max(1, min(len(slots), len(todo))) if todo else 1
     threads = max(1, _cores() // parallel)
@@ -1131,6 +1176,65 @@ def stage_train(ctx: Context) -> dict[str, Any]:
     return done_info
 
 
+def _use_shipped(
+    ctx: Context, todo: list[tuple[float, str]], done_info: dict[str, Any]
+) -> list[tuple[float, str]]:
+    """Take the models of ``todo`` that the plan's models folder holds (checked against this
+    run's config hash and MVM; a mismatch is an error naming it) into the run; return the rest,
+    which are trained."""
+    from . import shipped
+    from .mvm import Mvm
+
+    p = ctx.plan
+    man = shipped.load_manifest(str(p.models))
+    rest = []
+    for b, m in todo:
+        entry = shipped.find_entry(man, b, m)
+        if entry is None:
+            ctx.log(f"  beta {beta_label(b)} {m}: not in {p.models}, trained here")
+            rest.append((b, m))
+            continue
+        mvm = Mvm.load(str(_mvm_path(ctx, b))).matrix if m == "cnn+mvm" else None
+        shipped.check_entry(entry, p.config(b).hash(), mvm, what="run")
+        src = Path(str(p.models)) / entry["file"]
+        dst = _model_path(ctx, b, m)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+        hist_name = entry.get("history")
+        hist: dict[str, Any] = {}
+        if hist_name:
+            hist = _read_json(Path(str(p.models)) / hist_name) or {}
+            atomic_write_json(dst.with_suffix("").with_suffix(".history.json"), hist)
+        info = _training_info(hist, float(entry.get("train_time_s") or 0.0), b, m, 0)
+        info.update(
+            {
+                "shipped": str(p.models),
+                "trained_on": entry.get("trained_on"),
+                "seconds": float(entry.get("train_time_s") or info["seconds"]),
+            }
+        )
+        if not hist.get("history"):
+            info.update(
+                {
+                    "epochs": entry.get("epochs"),
+                    "best_epoch": entry.get("best_epoch"),
+                    "best_val_J": entry.get("best_val_J"),
+                    "baseline_J": entry.get("baseline_J"),
+                    "precision": entry.get("precision"),
+                    "device": entry.get("device"),
+                }
+            )
+        atomic_write_json(dst.with_suffix(".done.json"), info)
+        done_info[f"{beta_label(b)}/{m}"] = info
+        ctx.log(
+            f"  beta {beta_label(b)} {m}: shipped model {src} (trained on "
+            f"{entry.get('trained_on')}, {entry.get('epochs')} epochs), not trained here"
+        )
+    return rest
+
+
 def _epochs_in_log(path: Path, epochs: int) -> int:
     try:
         text = path.read_text(errors="replace")
@@ -1168,12 +1272,18 @@ def _training_info(hist: dict, seconds: float, beta: float, mode: str, threads: 
 
 # -- fig5 -------------------------------------------------------------------------------------
 def _rec_specs(ctx: Context, beta: float) -> dict[str, dict[str, Any]]:
+    """The reconstructors of one beta: the MVM and the plan's models."""
     mvm = str(_mvm_path(ctx, beta))
-    return {
-        MVM: {"kind": "mvm", "mvm": mvm},
-        CNN: {"kind": "cnn", "model": str(_model_path(ctx, beta, "cnn"))},
-        CNN_MVM: {"kind": "cnn+mvm", "model": str(_model_path(ctx, beta, "cnn+mvm")), "mvm": mvm},
-    }
+    specs: dict[str, dict[str, Any]] = {MVM: {"kind": "mvm", "mvm": mvm}}
+    if "cnn" in ctx.plan.modes:
+        specs[CNN] = {"kind": "cnn", "model": str(_model_path(ctx, beta, "cnn"))}
+    if "cnn+mvm" in ctx.plan.modes:
+        specs[CNN_MVM] = {
+            "kind": "cnn+mvm",
+            "model": str(_model_path(ctx, beta, "cnn+mvm")),
+            "mvm": mvm,
+        }
+    return specs
 
 
 def stage_fig5(ctx: Context) -> dict[str, Any]:
@@ -1198,6 +1308,31 @@ def stage_fig5(ctx: Context) -> dict[str, Any]:
     backend = sorted({v for t in res for v in t["backend"].values()})
     atomic_write_json(ctx.path("fig5", "results.json"), {"rows": rows, "backend": backend})
     return {"rows": len(rows), "backend": backend}
+
+
+# -- fitting ----------------------------------------------------------------------------------
+def stage_fitting(ctx: Context) -> dict[str, Any]:
+    """The fitting-error test of every model (and the MVM) for each beta that has models."""
+    p = ctx.plan
+    tasks = [
+        {
+            "beta": beta_label(b),
+            "config": p.config(b).to_json(),
+            "recs": _rec_specs(ctx, b),
+            "r0_cm": list(p.fitting_r0_cm),
+            "screens": p.fitting_screens,
+            "seed": p.fitting_seed,
+        }
+        for b in p.betas
+    ]
+    bar = ctx.bar(len(tasks), "beta")
+    try:
+        res = run_tasks(fitting_task, tasks, min(ctx.workers, len(tasks)), bar.update)
+    finally:
+        bar.close()
+    rows = [r for t in res for r in t["rows"]]
+    atomic_write_json(ctx.path("fitting", "results.json"), {"rows": rows})
+    return {"rows": len(rows)}
 
 
 # -- closed-loop grids ------------------------------------------------------------------------
@@ -1455,7 +1590,10 @@ class Stage:
     version: int = 1
 
 
-_OPTIONAL_FIELDS = frozenset({"dataset_highorder"})
+_OPTIONAL_FIELDS = frozenset({"dataset_highorder", "models"})
+#: Fields that count in a stage's inputs only when they differ from their default, so that
+#: adding them kept old stamps valid.
+_DEFAULT_OMITTED = {"modes": ("cnn", "cnn+mvm")}
 _LOOP_FIELDS = ("table2_betas", "r0_cm", "wind_ms", "iterations", "last")
 _F7_FIELDS = ("fig7_beta", "fig7_conditions", "fig7_photons")
 STAGES: tuple[Stage, ...] = (
@@ -1486,7 +1624,16 @@ STAGES: tuple[Stage, ...] = (
     Stage(
         "train",
         ("dataset", "mvm"),
-        ("epochs", "lr_step", "batch_size", "eps", "precision", "train_seed"),
+        (
+            "epochs",
+            "lr_step",
+            "batch_size",
+            "eps",
+            "precision",
+            "train_seed",
+            "models",
+            "modes",
+        ),
         ("models",),
         stage_train,
         "CNN and CNN+MVM per beta (nlwfs_train)",
@@ -1498,6 +1645,14 @@ STAGES: tuple[Stage, ...] = (
         ("fig5",),
         stage_fig5,
         "residual RMS vs input RMS",
+    ),
+    Stage(
+        "fitting",
+        ("mvm", "train"),
+        ("fitting_r0_cm", "fitting_screens", "fitting_seed"),
+        ("fitting",),
+        stage_fitting,
+        "fitting-error response of every model (loop safety)",
     ),
     Stage(
         "alpha_scan",
@@ -1525,7 +1680,7 @@ STAGES: tuple[Stage, ...] = (
     ),
     Stage(
         "report",
-        ("dataset", "mvm", "train", "fig5", "alpha_scan", "table2", "fig7"),
+        ("dataset", "mvm", "train", "fig5", "fitting", "alpha_scan", "table2", "fig7"),
         ("last",),
         ("report.md", "figures", "csv", "results.json"),
         stage_report,
@@ -1560,7 +1715,10 @@ def stage_inputs(plan: Plan, out: Path, stage: Stage) -> dict[str, Any]:
         "configs": {beta_label(b): plan.config(b).hash() for b in plan.betas},
         # Optional entries count only when set, so that adding one keeps old stamps valid.
         "plan": {
-            k: pd[k] for k in stage.plan_fields if not (k in _OPTIONAL_FIELDS and pd[k] is None)
+            k: pd[k]
+            for k in stage.plan_fields
+            if not (k in _OPTIONAL_FIELDS and pd[k] is None)
+            and not (k in _DEFAULT_OMITTED and tuple(pd[k]) == _DEFAULT_OMITTED[k])
         },
         "upstream": upstream,
     }
@@ -1757,6 +1915,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         plan = plan.replace(device=args.device)
     if getattr(args, "precision", None):
         plan = plan.replace(precision=args.precision)
+    if getattr(args, "models", None):
+        from .shipped import load_manifest
+
+        load_manifest(args.models)  # refuse a missing or damaged folder now
+        plan = plan.replace(models=str(Path(args.models).resolve()))
     stages = None
     if args.stages:
         stages = [s.strip() for s in args.stages.split(",") if s.strip()]
@@ -1842,6 +2005,13 @@ def add_cli(
         choices=("auto", "fp32", "bf16", "fp16"),
         help="training precision (default auto: bf16 on a GPU and on CPUs with bf16 units, "
         "fp32 elsewhere); part of the training stage's cache key",
+    )
+    s.add_argument(
+        "--models",
+        metavar="DIR",
+        help="use the shipped models in DIR (manifest.json, e.g. models/paper) instead of "
+        "training them; each must match this run's config and MVM, else an error names the "
+        "difference; models DIR lacks are trained",
     )
     s.add_argument("--no-progress", action="store_true", help="no progress bars")
     s.set_defaults(func=_cmd_reproduce)

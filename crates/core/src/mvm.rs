@@ -57,8 +57,10 @@ pub use worker::{MvmHelper, MvmWorker};
 
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
+use faer::diag::Diag;
+use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par, Side};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::HashMap;
@@ -89,8 +91,41 @@ pub const CALIBRATION_FIELDS: &[&str] = &[
     "photons",
 ];
 
-fn par() -> Par {
-    Par::rayon(0)
+/// Columns per block of [`matmul_det`].
+const DET_COLS: usize = 64;
+
+/// `dst = lhs * rhs` with the same bits for any thread count: `dst`'s columns in fixed blocks of
+/// [`DET_COLS`], each block a sequential product, the blocks in parallel. (faer's own parallel
+/// product splits the work by the thread count, which moves the rounding: a calibration on 1 and
+/// 2 threads gave different matrix bytes.)
+fn matmul_det(dst: MatMut<'_, f64>, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>) {
+    dst.par_col_chunks_mut(DET_COLS)
+        .zip(rhs.par_col_chunks(DET_COLS))
+        .for_each(|(d, r)| matmul(d, Accum::Replace, lhs, r, 1.0, Par::Seq));
+}
+
+/// Eigenvalues (ascending) and orthonormal eigenvectors of the symmetric `a` (lower triangle
+/// read), sequential so that the bits do not depend on the thread count.
+fn symmetric_eigen(a: MatRef<'_, f64>) -> Result<(Diag<f64>, Mat<f64>)> {
+    use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
+    let n = a.nrows();
+    let mut u = Mat::<f64>::zeros(n, n);
+    let mut s = Diag::<f64>::zeros(n);
+    let req = self_adjoint_evd_scratch::<f64>(n, ComputeEigenvectors::Yes, Par::Seq, default());
+    self_adjoint_evd(
+        a,
+        s.as_mut(),
+        Some(u.as_mut()),
+        Par::Seq,
+        MemStack::new(&mut MemBuffer::new(req)),
+        default(),
+    )
+    .map_err(|e| Error::value("a", format!("eigendecomposition of A^T A failed: {e:?}")))?;
+    Ok((s, u))
+}
+
+fn default<T: Default>() -> T {
+    T::default()
 }
 
 /// The default alpha grid: 20 values log-spaced from 1e-5 to 1e5.
@@ -269,24 +304,13 @@ impl<'a> Tikhonov<'a> {
         check_finite("a", a)?;
         let n = a.ncols();
         let mut ata = Mat::<f64>::zeros(n, n);
-        matmul(ata.as_mut(), Accum::Replace, a.transpose(), a, 1.0, par());
-        let evd = ata
-            .self_adjoint_eigen(Side::Lower)
-            .map_err(|e| Error::value("a", format!("eigendecomposition of A^T A failed: {e:?}")))?;
-        let lambda: Vec<f64> = evd
-            .S()
-            .column_vector()
-            .iter()
-            .map(|&l| l.max(0.0))
-            .collect();
+        matmul_det(ata.as_mut(), a.transpose(), a);
+        let (s, u) = symmetric_eigen(ata.as_ref())?;
+        let lambda: Vec<f64> = s.column_vector().iter().map(|&l| l.max(0.0)).collect();
         if lambda.iter().any(|l| !l.is_finite()) {
             return Err(Error::NonFinite("eigenvalues of A^T A"));
         }
-        Ok(Tikhonov {
-            a,
-            lambda,
-            v: evd.U().to_owned(),
-        })
+        Ok(Tikhonov { a, lambda, v: u })
     }
 
     /// Eigenvalues of `A^T A` (ascending; squared singular values of `A`).
@@ -305,14 +329,7 @@ impl<'a> Tikhonov<'a> {
         let n = self.v.nrows();
         let vs = Mat::from_fn(n, n, |i, k| self.v[(i, k)] / (self.lambda[k] + alpha));
         let mut p = Mat::<f64>::zeros(n, n);
-        matmul(
-            p.as_mut(),
-            Accum::Replace,
-            vs.as_ref(),
-            self.v.transpose(),
-            1.0,
-            par(),
-        );
+        matmul_det(p.as_mut(), vs.as_ref(), self.v.transpose());
         Ok(p)
     }
 
@@ -321,7 +338,7 @@ impl<'a> Tikhonov<'a> {
         let p = self.inverse_gram(alpha)?;
         let n = p.nrows();
         let mut rt = Mat::<f64>::zeros(self.a.nrows(), n);
-        matmul(rt.as_mut(), Accum::Replace, self.a, p.as_ref(), 1.0, par());
+        matmul_det(rt.as_mut(), self.a, p.as_ref());
         Ok(rt)
     }
 
@@ -374,25 +391,11 @@ impl<'a> Tikhonov<'a> {
         check_finite("val_s", val_s)?;
         check_finite("val_c", val_c)?;
         let mut sa = Mat::<f64>::zeros(n_val, n_act);
-        matmul(sa.as_mut(), Accum::Replace, val_s, self.a, 1.0, par());
+        matmul_det(sa.as_mut(), val_s, self.a);
         let mut y = Mat::<f64>::zeros(n_val, n_act);
-        matmul(
-            y.as_mut(),
-            Accum::Replace,
-            sa.as_ref(),
-            self.v.as_ref(),
-            1.0,
-            par(),
-        );
+        matmul_det(y.as_mut(), sa.as_ref(), self.v.as_ref());
         let mut z = Mat::<f64>::zeros(n_val, n_act);
-        matmul(
-            z.as_mut(),
-            Accum::Replace,
-            val_c,
-            self.v.as_ref(),
-            1.0,
-            par(),
-        );
+        matmul_det(z.as_mut(), val_c, self.v.as_ref());
         let norm = 1.0 / (n_val as f64 * n_act as f64);
         let mse: Vec<f64> = alphas
             .par_iter()
@@ -899,7 +902,7 @@ mod tests {
         }
         let sv = Mat::from_fn(s.len(), 1, |i, _| s[i]);
         let rhs = a.transpose() * &sv;
-        let llt = m.llt(Side::Lower).unwrap();
+        let llt = m.llt(faer::Side::Lower).unwrap();
         use faer::linalg::solvers::Solve;
         let x = llt.solve(&rhs);
         (0..n).map(|i| x[(i, 0)]).collect()
@@ -959,6 +962,37 @@ mod tests {
                 "alpha {alpha}: sweep mse {} vs direct {mse}",
                 sw.mse[k]
             );
+        }
+    }
+
+    /// The calibration's linear algebra gives the same bits on any number of threads (a
+    /// shipped CNN+MVM model records its MVM's matrix hash; a calibration on another machine
+    /// must reproduce it).
+    #[test]
+    fn mvm_tikhonov_bits_do_not_depend_on_threads() {
+        // Large enough for faer to split its own products and eigensolver by thread (at
+        // 700 x 200 they were sequential anyway).
+        let a = random_spectrum_a(3000, 600, 1e3, 5);
+        let (s, c) = validation(a.as_ref(), 70, 0.1, 1e-3, 6);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let t = Tikhonov::new(a.as_ref()).unwrap();
+                let sw = t.sweep(s.as_ref(), c.as_ref(), &[1e-4, 1e-2]).unwrap();
+                (t.reconstructor_f32(1e-3).unwrap(), sw.mse)
+            })
+        };
+        let (r1, m1) = run(1);
+        for threads in [2, 3] {
+            let (r, m) = run(threads);
+            assert!(
+                r.iter().zip(&r1).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "R differs between 1 and {threads} threads"
+            );
+            assert_eq!(m, m1, "sweep differs between 1 and {threads} threads");
         }
     }
 
