@@ -395,3 +395,115 @@ def test_damaged_metadata_is_refused_by_name(reference, tmp_path, capsys, damage
     assert main(["dataset", "info", str(dst)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("nlwfs: error:") and "damaged" in err and "Traceback" not in err
+
+
+# -- damage: lost files and flipped bits (issue #27, items 6 and 20) ------------------------
+def _copy_store(ds, dst):
+    import shutil
+
+    shutil.copytree(Path(ds.path), dst)
+    return dst
+
+
+def _inner_codecs(path, name):
+    """The codec names of an array's chunks (for a sharded array, of its inner chunks)."""
+    import json
+
+    codecs = json.loads((path / name / "zarr.json").read_text())["codecs"]
+    if codecs[0]["name"] == "sharding_indexed":
+        codecs = codecs[0]["configuration"]["codecs"]
+    return [c["name"] for c in codecs]
+
+
+def test_deleted_shard_is_refused_by_name_and_resume_rebuilds_it(reference, tiny, tmp_path, capsys):
+    """Item 6: `rm ds.zarr/measurements/c/9/0/0/0` left a store that said complete, read the
+    chunk as zeros and was not repaired by --resume."""
+    ds, ref = reference
+    dst = _copy_store(ds, tmp_path / "d.zarr")
+    shard = dst / "measurements" / "c" / "2" / "0" / "0" / "0"
+    assert shard.is_file() and (dst / "chunks_done" / "c" / "2").is_file()
+    shard.unlink()
+    (dst / "sigma" / "c" / "4").write_bytes(b"")  # an emptied file is lost too
+    with pytest.raises(ValueError, match=r"measurements/c/2/0/0/0.*sigma/c/4.*--resume"):
+        D.open(dst)
+    assert D.missing_chunks(dst) == [2, 4]
+    part = D.open(dst, allow_incomplete=True)
+    assert part.missing_chunks == [2, 4] and not part.complete
+    assert cli.main(["dataset", "info", str(dst)]) == 1
+    out = capsys.readouterr().out
+    assert "DAMAGED" in out and "measurements/c/2/0/0/0" in out
+    markers = dst / "chunks_done" / "c"
+    kept = {k: os.stat(markers / str(k)).st_mtime_ns for k in (0, 1, 3)}
+    fixed = D.generate(tiny, N, dst, seed=7, chunk_size=64, resume=True, progress=False)
+    assert fixed.complete and shard.is_file()
+    assert {k: os.stat(markers / str(k)).st_mtime_ns for k in kept} == kept  # only 2, 4 redone
+    _assert_identical(ref, _arrays(D.open(dst)))
+    # generate_chunk, the distributed task, repairs such a chunk too instead of skipping it.
+    (dst / "coefficients" / "c" / "1" / "0").unlink()
+    assert D.generate_chunk(dst, 1) == 64
+    _assert_identical(ref, _arrays(D.open(dst)))
+
+
+def test_flipped_bits_in_a_shard_are_refused_by_name(reference, tiny, tmp_path):
+    """Item 20: 8 flipped bits in a coefficients shard read back wrong silently."""
+    ds, ref = reference
+    dst = _copy_store(ds, tmp_path / "d.zarr")
+    shard = dst / "coefficients" / "c" / "1" / "0"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    damaged = D.open(dst)  # every file is there: only reading finds the damage
+    c = damaged.coefficients
+    where = r"'coefficients', chunk 1 \(samples 64 to 127, file coefficients/c/1/0\)"
+    for key in (slice(None), 100, -200, np.array([3, 70]), slice(60, 70)):
+        with pytest.raises(ValueError, match=where + r".*damaged.*chunks_done/c/1.*--resume"):
+            c[key]
+    with pytest.raises(ValueError, match="'coefficients'"):
+        damaged[70]
+    # The other chunks and arrays still read, and right.
+    np.testing.assert_array_equal(c[:64], ref["coefficients"][:64])
+    np.testing.assert_array_equal(c[np.array([0, 299])], ref["coefficients"][[0, 299]])
+    np.testing.assert_array_equal(damaged.measurements[:], ref["measurements"])
+    # The repair the message suggests works: delete the file, resume.
+    shard.unlink()
+    fixed = D.generate(tiny, N, dst, seed=7, chunk_size=64, resume=True, progress=False)
+    _assert_identical(ref, _arrays(fixed))
+
+
+def test_new_stores_carry_crc32c_checksums(reference, capsys):
+    ds, _ = reference
+    path = Path(ds.path)
+    assert _inner_codecs(path, "measurements") == ["bytes", "blosc", "crc32c"]
+    assert _inner_codecs(path, "coefficients") == ["bytes", "blosc", "crc32c"]
+    assert _inner_codecs(path, "sigma") == ["bytes", "crc32c"]
+    for name in ("train_indices", "val_indices"):
+        assert _inner_codecs(path, name)[-1] == "crc32c", name
+    assert ds.metadata["format_version"] == 1  # the arrays describe their codecs themselves
+    assert cli.main(["dataset", "info", str(path)]) == 0
+    assert "crc32c on every chunk" in capsys.readouterr().out
+
+
+def test_store_without_checksums_still_opens_and_reads(
+    reference, tiny, tmp_path, monkeypatch, capsys
+):
+    """Stores made before item 20 (no crc32c) open, read the same values, and are repaired."""
+    _, ref = reference
+    path = tmp_path / "old.zarr"
+    monkeypatch.setattr(D, "_CHECKSUM", False)
+    D.generate(tiny, N, path, seed=7, workers=1, chunk_size=64, progress=False)
+    monkeypatch.undo()
+    assert _inner_codecs(path, "measurements") == ["bytes", "blosc"]
+    assert _inner_codecs(path, "sigma") == ["bytes"]
+    ds = D.open(path)
+    assert ds.complete
+    _assert_identical(ref, _arrays(ds))  # the checksum changes the bytes, not the values
+    assert cli.main(["dataset", "info", str(path)]) == 0
+    assert "checksums    none" in capsys.readouterr().out
+    new = Path(reference[0].path) / "coefficients" / "c" / "0" / "0"
+    assert new.stat().st_size == (path / "coefficients" / "c" / "0" / "0").stat().st_size + 4
+    (path / "measurements" / "c" / "3" / "0" / "0" / "0").unlink()
+    with pytest.raises(ValueError, match="measurements/c/3/0/0/0"):
+        D.open(path)
+    ds = D.generate(tiny, N, path, seed=7, chunk_size=64, resume=True, progress=False)
+    assert _inner_codecs(path, "measurements") == ["bytes", "blosc"]  # still its own codecs
+    _assert_identical(ref, _arrays(ds))

@@ -27,6 +27,14 @@ Storage: a zarr (format 3) group, one directory::
     train_indices/     int64, sorted;  val_indices/  int64, sorted (seeded 80/20 permutation)
     chunks_done/       int64 (num_chunks,): the completion markers, one file per chunk
 
+Every data array's codec chain ends with a crc32c checksum (zarr's ``Crc32cCodec``, after the
+compression; inside a shard, one per inner chunk, and zarr checksums the shard index itself),
+so a flipped bit on disk fails the read with a ``ValueError`` naming the array, chunk, samples
+and file instead of reading back wrong (issue #27, item 20). The checksum changes the bytes on
+disk, not the values. Stores made before it have no checksum and read exactly as before: zarr
+takes the codecs from each array's own ``zarr.json``, so the format version stays 1 (a bump
+would only make older nlwfs refuse stores it reads correctly).
+
 Why zarr rather than HDF5: a zarr array is a directory of independent files, so worker threads,
 processes or machines (Ray, Dask) write disjoint chunks with no lock and no single writer, and an
 interrupted write can damage only the chunk being written. HDF5 needs one writer (or MPI-IO) per
@@ -52,7 +60,13 @@ chunk ``k`` of the ``chunks_done`` array (8 bytes, uncompressed), so the store s
 zarr hierarchy. It holds the store's random ``store_token``, so a straggler from a deleted
 store cannot mark a chunk of its replacement, and a missing, empty or foreign marker means "not
 done". A full disk, a crash or a ``SIGKILL`` therefore never leaves a marker on a chunk that is
-not fully on disk; ``resume`` redoes exactly the chunks without a valid marker.
+not fully on disk; ``resume`` redoes exactly the chunks without a valid marker. A chunk whose
+marker is valid but one of whose files (a shard of ``measurements`` or ``coefficients``, the
+chunk of ``sigma``; their keys come from each array's chunk grid and key encoding) is missing or
+empty is not done either (issue #27, item 6): :func:`open` refuses the store naming the files,
+and ``resume`` redoes the chunk. Every chunk file is written even when it equals the fill value
+(``write_empty_chunks=True``), so an absent file is always damage. These are ``stat`` calls; the
+bytes inside a file are checked, by the checksum, when they are read.
 
 Distributed use: :func:`create` writes the metadata once; :func:`generate_chunk` ``(path, k)``
 is a plain, idempotent function that reads everything else from the store, so an engine can map
@@ -66,6 +80,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import datetime as _dt
+import itertools
 import json
 import math
 import os
@@ -112,6 +127,10 @@ _MAX_CHUNK_BYTES = 256 * 1024 * 1024  # a chunk's measurements in memory
 _MAX_IN_FLIGHT_BYTES = 256 * 1024 * 1024  # all workers' chunks (RSS is about 3x this + 100 MB)
 _MAX_SEED = 2**32 - 1  # (seed, i) -> SeedSequence entropy stays one-to-one
 _HIGHORDER_KEY = 1  # third SeedSequence word of the high-order screen draws
+# New stores end every data array's codec chain with crc32c (issue #27, item 20). A private
+# switch so that tests can still make a store as nlwfs made it before (no checksum).
+_CHECKSUM = True
+_MAX_NAMED = 8  # files or chunks named in one error message
 
 
 # -- per-sample draws ---------------------------------------------------------------------------
@@ -438,7 +457,7 @@ def create(
     directory) and return its metadata. The store is built beside ``path`` and renamed into
     place, so ``path`` is either absent or a complete store. :func:`generate` calls this."""
     import zarr
-    from zarr.codecs import BloscCodec
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
     from . import __version__
 
@@ -497,6 +516,9 @@ def create(
         group = zarr.open_group(tmp, mode="w-", zarr_format=3)
         group.attrs[_ATTR] = meta
         codec = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+        # The checksum goes last, over the compressed bytes: inside a shard each inner chunk
+        # carries its own crc32c (zarr already checksums the shard index).
+        crc: tuple[Any, ...] = (Crc32cCodec(),) if _CHECKSUM else ()
         key_enc = {"name": "default", "separator": "/"}
         for name, shape, dtype in (
             ("measurements", (n_samples, 2, m, m), "float32"),
@@ -510,7 +532,7 @@ def create(
                 dtype=dtype,
                 chunks=(inner, *shape[1:]),
                 shards=(chunk_size, *shape[1:]),
-                compressors=codec,
+                compressors=(codec, *crc),
                 fill_value=0.0,
                 chunk_key_encoding=key_enc,
             )
@@ -519,7 +541,7 @@ def create(
             shape=(n_samples,),
             dtype="float64",
             chunks=(chunk_size,),
-            compressors=None,
+            compressors=crc or None,
             fill_value=0.0,
             chunk_key_encoding=key_enc,
         )
@@ -529,12 +551,14 @@ def create(
                 shape=idx.shape,
                 dtype="int64",
                 chunks=(max(1, idx.size),),
-                compressors=codec,
+                compressors=(codec, *crc),
                 fill_value=0,
                 chunk_key_encoding=key_enc,
             )
             if idx.size:
                 a[:] = idx
+        # The markers stay 8 raw bytes without a checksum: each holds the random store token,
+        # so a damaged marker reads as "not done" and its chunk is redone, never trusted.
         group.create_array(
             _DONE,
             shape=(meta["num_chunks"],),
@@ -558,7 +582,7 @@ def _marker(path: Path, k: int) -> Path:
     return path / _DONE / "c" / str(k)
 
 
-def _is_done(path: Path, k: int, token: int) -> bool:
+def _marker_ok(path: Path, k: int, token: int) -> bool:
     try:
         b = _marker(path, k).read_bytes()
     except OSError:
@@ -566,11 +590,77 @@ def _is_done(path: Path, k: int, token: int) -> bool:
     return len(b) == 8 and int.from_bytes(b, "little") == token
 
 
+def _layouts(path: Path) -> list[tuple[str, Any]]:
+    """``(name, zarr array metadata)`` of the per-sample arrays (``_ARRAYS``) of a store."""
+    import zarr
+
+    out = []
+    for name in _ARRAYS:
+        try:
+            md = zarr.open_array(path / name, mode="r").metadata
+        except Exception as e:  # a missing or unreadable zarr.json: nothing to resume from
+            raise ValueError(
+                f"dataset {str(path)!r}: array {name!r} cannot be opened ({e}); the store is "
+                "damaged, regenerate it (nlwfs dataset generate ... --overwrite)"
+            ) from e
+        out.append((name, md))
+    return out
+
+
+def _outer_keys(md: Any, lo: int, hi: int) -> list[str]:
+    """The store keys (``c/9/0/0/0``) of the outer chunks (shards, or chunks of an unsharded
+    array) holding samples ``lo`` to ``hi - 1`` of an array, from its chunk grid and chunk key
+    encoding."""
+    grid = tuple(md.chunk_grid.chunk_shape)
+    ranges = [range(lo // grid[0], (hi - 1) // grid[0] + 1)] if hi > lo else [range(0)]
+    ranges += [range(-(-s // c)) for s, c in zip(md.shape[1:], grid[1:], strict=True)]
+    return [md.encode_chunk_key(coords) for coords in itertools.product(*ranges)]
+
+
+def _lost_files(path: Path, meta: dict[str, Any], chunks: Iterable[int]) -> dict[int, list[str]]:
+    """The chunk files (``measurements/c/9/0/0/0``, relative to ``path``) of ``chunks`` that
+    are missing or empty, by chunk; chunks whose files are all there are left out.
+
+    Every chunk file is always written: :func:`_write_chunk_data` writes with
+    ``write_empty_chunks=True`` (as it always did), so even a chunk equal to the fill value has
+    its file, and an absent one is damage, never an "empty chunk" zarr skipped. An empty file
+    is damage too (zarr reads a zero-length shard as fill values). Only ``stat`` calls: the
+    data is not read."""
+    chunks = list(chunks)
+    if not chunks:
+        return {}
+    layouts = _layouts(path)
+    cs, n = meta["chunk_size"], meta["n_samples"]
+    lost: dict[int, list[str]] = {}
+    for k in chunks:
+        lo, hi = k * cs, min(n, (k + 1) * cs)
+        for name, md in layouts:
+            for key in _outer_keys(md, lo, hi):
+                try:
+                    ok = (path / name / key).stat().st_size > 0
+                except OSError:
+                    ok = False
+                if not ok:
+                    lost.setdefault(k, []).append(f"{name}/{key}")
+    return lost
+
+
+def _chunk_state(path: Path, meta: dict[str, Any]) -> tuple[list[int], dict[int, list[str]]]:
+    """``(missing, lost)``: the chunks that are not done (no valid marker, or a marker but
+    missing chunk files), and among them those with a marker, with their missing files."""
+    token = meta["store_token"]
+    marked = [k for k in range(meta["num_chunks"]) if _marker_ok(path, k, token)]
+    lost = _lost_files(path, meta, marked)
+    done = set(marked) - set(lost)
+    return [k for k in range(meta["num_chunks"]) if k not in done], lost
+
+
 def missing_chunks(path: str | os.PathLike[str]) -> list[int]:
-    """Indices of the chunks of the store at ``path`` that have no valid completion marker."""
+    """Indices of the chunks of the store at ``path`` that are not complete: no valid
+    completion marker, or a marker while one of the chunk's files is missing or empty (a shard
+    deleted by hand, a lost file). :func:`generate_chunk` (and so ``resume``) redoes them."""
     p = Path(path)
-    meta = _meta_or_raise(p)
-    return [k for k in range(meta["num_chunks"]) if not _is_done(p, k, meta["store_token"])]
+    return _chunk_state(p, _meta_or_raise(p))[0]
 
 
 _sim_cache: dict[str, Any] = {}
@@ -593,6 +683,8 @@ def _write_chunk_data(path: Path, start: int, sigma: Any, coeffs: Any, meas: Any
     import zarr
 
     for name, data in (("sigma", sigma), ("coefficients", coeffs), ("measurements", meas)):
+        # write_empty_chunks: every chunk gets its file, even one equal to the fill value, so
+        # that a missing file always means damage (see _lost_files).
         arr = zarr.open_array(path / name, mode="r+").with_config({"write_empty_chunks": True})
         arr[start : start + len(data)] = data
 
@@ -613,10 +705,11 @@ def generate_chunk(path: str | os.PathLike[str], chunk_index: int, force: bool =
         raise ValueError(f"`chunk_index` {k} is out of range: the store has {n_chunks} chunks")
     token = meta["store_token"]
     marker = _marker(p, k)
-    if _is_done(p, k, token):
-        if not force:
+    if _marker_ok(p, k, token):
+        if not force and not _lost_files(p, meta, [k]):
             return 0
-        marker.unlink()
+        # Redo it (forced, or a chunk file is missing): no marker while the files change.
+        marker.unlink(missing_ok=True)
         _fsync_path(marker.parent)
     cs, n = meta["chunk_size"], meta["n_samples"]
     start, stop = k * cs, min(n, (k + 1) * cs)
@@ -887,7 +980,11 @@ def _run_chunks(
 class LazyArray:
     """A read-only view of one stored array: ``a[i]``, ``a[start:stop:step]``, ``a[index_array]``
     or ``a[bool_mask]`` read only the chunks involved and return numpy arrays. It pickles by
-    path, so it can go to ``DataLoader`` worker processes."""
+    path, so it can go to ``DataLoader`` worker processes.
+
+    A chunk whose bytes fail to decode (its crc32c checksum does not match, in stores made
+    since issue #27 item 20; or its compressed data is broken, in older ones) raises
+    ``ValueError`` naming the array, the chunk, its samples and its file."""
 
     def __init__(self, path: Path, name: str) -> None:
         self._path, self._name = path, name
@@ -921,18 +1018,73 @@ class LazyArray:
         a = self[:]
         return a if dtype is None else a.astype(dtype, copy=False)
 
+    def _read(self, fetch: Callable[[], Any], rows: Callable[[], NDArray[np.int64]]) -> Any:
+        """``np.asarray(fetch())``; a decoding error becomes a ValueError naming the damaged
+        chunks among those holding ``rows()`` (the sample indices read)."""
+        try:
+            return np.asarray(fetch())
+        except (ValueError, RuntimeError) as e:  # crc32c mismatch; broken blosc data
+            damage = self._damage(rows())
+            if damage is None:
+                raise
+            raise damage from e
+
+    def _damage(self, rows: NDArray[np.int64]) -> ValueError | None:
+        """Read each outer chunk holding ``rows`` alone; the error naming those that fail to
+        decode, or None when all decode (the error was not damage)."""
+        a = self._zarr
+        c0 = int(a.metadata.chunk_grid.chunk_shape[0])
+        n = self.shape[0]
+        bad: list[tuple[int, int, int, list[str], str]] = []
+        for j in np.unique(rows // c0).tolist():
+            lo, hi = j * c0, min(n, (j + 1) * c0)
+            try:
+                a[lo:hi]
+            except (ValueError, RuntimeError) as e:
+                keys = [f"{self._name}/{k}" for k in _outer_keys(a.metadata, lo, hi)]
+                bad.append((j, lo, hi, keys, str(e)))
+        if not bad:
+            return None
+        where = "; ".join(
+            f"chunk {j} (samples {lo} to {hi - 1}, file {', '.join(keys)}) fails to decode: {why}"
+            for j, lo, hi, keys, why in bad[:_MAX_NAMED]
+        )
+        if len(bad) > _MAX_NAMED:
+            where += f"; and {len(bad) - _MAX_NAMED} more chunks"
+        if self._name in _ARRAYS:
+            meta = _read_meta(self._path) or {}
+            cs = meta.get("chunk_size") or c0
+            markers = sorted({f"{_DONE}/c/{lo // cs}" for _, lo, _, _, _ in bad})
+            fix = (
+                "delete the damaged file(s) (or the chunk marker(s) "
+                + ", ".join(markers[:_MAX_NAMED])
+                + ") and resume generation (nlwfs dataset generate ... --resume), which redoes "
+                "exactly those chunks, or regenerate the store with --overwrite"
+            )
+        else:
+            fix = "regenerate the store (nlwfs dataset generate ... --overwrite)"
+        return ValueError(
+            f"dataset {str(self._path)!r}: array {self._name!r}, {where}; the store is "
+            f"damaged: {fix}"
+        )
+
     def __getitem__(self, key: Any) -> Any:
         if not isinstance(key, tuple):
             key = (key,)
         first, rest = (key[0], key[1:]) if key else (slice(None), ())
+        n = self.shape[0] if self.shape else 0
         if isinstance(first, slice) or first is Ellipsis:
-            return np.asarray(self._zarr[key])
+            sl = first if isinstance(first, slice) else slice(None)
+            return self._read(
+                lambda: self._zarr[key], lambda: np.arange(*sl.indices(n), dtype=np.int64)
+            )
         if isinstance(first, int | np.integer) and not isinstance(first, bool):
-            n = self.shape[0]
             i = int(first)
             if not -n <= i < n:
                 raise IndexError(f"index {i} is out of bounds for length {n}")
-            return np.asarray(self._zarr[(i % n, *rest)])
+            return self._read(
+                lambda: self._zarr[(i % n, *rest)], lambda: np.array([i % n], np.int64)
+            )
         idx = np.asarray(first)
         n = self.shape[0]
         if idx.dtype == bool:
@@ -948,7 +1100,7 @@ class LazyArray:
         if uniq.size == 0:
             out = np.empty((0, *self.shape[1:]), self.dtype)
         else:
-            out = np.asarray(self._zarr.oindex[(uniq,)])
+            out = self._read(lambda: self._zarr.oindex[(uniq,)], lambda: uniq.astype(np.int64))
         out = out[inverse]
         return out[(slice(None), *rest)] if rest else out
 
@@ -965,8 +1117,6 @@ class Dataset:
     """
 
     def __init__(self, path: Path, meta: dict[str, Any], missing: list[int]) -> None:
-        import zarr
-
         self.path = path
         self.metadata = meta
         self.config = Config.from_json(meta["config"])
@@ -974,8 +1124,8 @@ class Dataset:
         self.measurements = LazyArray(path, "measurements")
         self.coefficients = LazyArray(path, "coefficients")
         self.sigma = LazyArray(path, "sigma")
-        self.train_indices = np.asarray(zarr.open_array(path / "train_indices", mode="r")[:])
-        self.val_indices = np.asarray(zarr.open_array(path / "val_indices", mode="r")[:])
+        self.train_indices = LazyArray(path, "train_indices")[:]
+        self.val_indices = LazyArray(path, "val_indices")[:]
 
     @property
     def complete(self) -> bool:
@@ -1001,14 +1151,38 @@ class Dataset:
         )
 
 
+def _lost_message(path: Path, lost: dict[int, list[str]]) -> str:
+    files = [f for k in sorted(lost) for f in lost[k]]
+    named = ", ".join(files[:_MAX_NAMED])
+    if len(files) > _MAX_NAMED:
+        named += f" and {len(files) - _MAX_NAMED} more"
+    chunks = ", ".join(map(str, sorted(lost)[:_MAX_NAMED])) + (
+        ", ..." if len(lost) > _MAX_NAMED else ""
+    )
+    return (
+        f"dataset {str(path)!r} is damaged: {len(lost)} chunk(s) marked complete ({chunks}) "
+        f"have missing or empty files: {named} (they would read as zeros); regenerate them "
+        "with resume=True (nlwfs dataset generate ... --resume)"
+    )
+
+
 def open(path: str | os.PathLike[str], allow_incomplete: bool = False) -> Dataset:
     """Open a dataset store for reading. An unfinished store (chunks without a completion
     marker, whose values would read as zeros) raises ``ValueError`` unless
-    ``allow_incomplete``."""
+    ``allow_incomplete``; so does a store whose markers say complete but where a chunk's file
+    is missing or empty (a deleted shard), naming the files (checked by ``stat``, without
+    reading data). Both are repaired by ``resume=True``. Damaged bytes inside a file are found
+    when it is read (:class:`LazyArray`)."""
     p = Path(path)
     meta = _meta_or_raise(p)
-    missing = missing_chunks(p)
+    missing, lost = _chunk_state(p, meta)
     if missing and not allow_incomplete:
+        if lost:
+            other = len(missing) - len(lost)
+            raise ValueError(
+                _lost_message(p, lost)
+                + (f"; {other} more chunks are not generated yet" if other else "")
+            )
         raise ValueError(
             f"dataset {str(p)!r} is incomplete: {len(missing)} of {meta['num_chunks']} chunks "
             "missing; finish it with resume=True (nlwfs dataset generate ... --resume) or pass "
@@ -1047,6 +1221,17 @@ def _cmd_generate(args: argparse.Namespace, config_from_args: Callable[..., Conf
     return 0
 
 
+def _has_checksum(md: Any) -> bool:
+    """Whether an array's codec chain (or, for a sharded array, its inner chunks' chain) ends
+    with a crc32c checksum."""
+    from zarr.codecs import Crc32cCodec, ShardingCodec
+
+    codecs = tuple(md.codecs)
+    if len(codecs) == 1 and isinstance(codecs[0], ShardingCodec):
+        codecs = tuple(codecs[0].codecs)
+    return bool(codecs) and isinstance(codecs[-1], Crc32cCodec)
+
+
 def _dir_bytes(p: Path) -> int:
     return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
 
@@ -1054,10 +1239,12 @@ def _dir_bytes(p: Path) -> int:
 def _cmd_info(args: argparse.Namespace) -> int:
     p = Path(args.path)
     meta = _meta_or_raise(p)
-    missing = missing_chunks(p)
+    missing, lost = _chunk_state(p, meta)
     cfg = Config.from_json(meta["config"])
     if args.json:
-        print(json.dumps({**meta, "missing_chunks": missing}, indent=2, sort_keys=True))
+        lost_json = {str(k): v for k, v in lost.items()}
+        doc = {**meta, "missing_chunks": missing, "lost_files": lost_json}
+        print(json.dumps(doc, indent=2, sort_keys=True))
         return 0
     m = cfg.output_pixels
     print(f"{p}: nlwfs dataset, format {meta['format_version']}, nlwfs {meta['nlwfs_version']}")
@@ -1070,6 +1257,12 @@ def _cmd_info(args: argparse.Namespace) -> int:
     done = meta["num_chunks"] - len(missing)
     print(f"  chunks       {done} of {meta['num_chunks']} complete ({meta['chunk_size']} samples)")
     print(f"  on disk      {_dir_bytes(p) / 2**20:.1f} MiB, created {meta['created_utc']}")
+    if all(_has_checksum(md) for _, md in _layouts(p)):
+        print("  checksums    crc32c on every chunk")
+    else:
+        print("  checksums    none (a store made before nlwfs checksummed its chunks)")
+    if lost:
+        print(f"  status       DAMAGED: {_lost_message(p, lost)}")
     if missing:
         print("  status       INCOMPLETE: finish with `nlwfs dataset generate ... --resume`")
     return 0 if not missing else 1
