@@ -1,6 +1,7 @@
 """Config presets, immutability and validation."""
 
 import dataclasses
+from pathlib import Path
 
 import nlwfs
 import pytest
@@ -78,3 +79,17 @@ def test_fields_outside_the_models_range_are_refused(field, value):
 def test_the_papers_seeing_range_is_accepted():
     for r0 in (0.067, 0.1, 0.2, 0.02):
         assert nlwfs.Config.preset("paper", r0_m=r0).r0_m == r0
+
+
+def test_extra_notes_do_not_change_the_hash():
+    """#27 item 16: the free-form `extra` field is user notes, not physics: it must not make an
+    MVM or model look as if made for another system; physical fields still do. The hashes of
+    configs without notes are unchanged (the committed quick-run report quotes its hash)."""
+    base = nlwfs.Config.preset("quick")
+    noted = nlwfs.Config.preset("quick", extra={"note": "bench run 3", "operator": "me"})
+    assert noted.hash() == base.hash()
+    assert noted != base  # the notes are still part of the config itself
+    assert nlwfs.Config.preset("quick", photons=5e5).hash() != base.hash()
+    report = Path(__file__).resolve().parents[1] / "docs" / "quick-run" / "report.md"
+    if report.exists():
+        assert f"hash `{base.hash()}`" in report.read_text()

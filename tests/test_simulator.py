@@ -164,6 +164,25 @@ def test_non_finite_phase_is_refused_by_name(small, bad):
             call(ph)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_phases_beyond_the_kernel_range_are_refused(small, dtype):
+    """#27 item 2: a constant 5e7 rad phase once gave 4.8x the input light, 1e10 NaN, 1e20
+    zeros; beyond +-4096 rad (the sine/cosine kernel's accurate range) the sensor refuses."""
+    for value in (5e7, 1e10, 1e20, -5000.0):
+        ph = np.zeros((64, 64), dtype)
+        ph[10:20, 10:20] = value
+        for call in (small.measure_phase, small.pupil_images):
+            with pytest.raises(ValueError, match=r"4096 rad"):
+                call(ph)
+    # Up to the limit the light is conserved (a constant phase is a piston: no effect).
+    ph = np.full((64, 64), 4000.0, dtype)
+    images = small.pupil_images(ph)
+    assert images.sum() == pytest.approx(small.pupil_images(np.zeros((64, 64))).sum(), rel=1e-4)
+    np.testing.assert_allclose(
+        small.measure_phase(ph), small.measure_phase(np.zeros((64, 64))), atol=2e-3
+    )
+
+
 def test_error_messages_name_the_problem(small):
     with pytest.raises(ValueError, match=r"shape \(64, 64\)"):
         small.pupil_images(np.zeros((10, 10)))

@@ -118,10 +118,14 @@ class Config:
         return json.dumps(d, sort_keys=True)
 
     def hash(self) -> str:
-        """A short hash of the physical fields (the name does not count); carried by datasets,
-        MVM files and trained models so that mismatches are refused."""
+        """A short hash of the physical fields (neither the name nor the free-form ``extra``
+        notes count); carried by datasets, MVM files and trained models so that mismatches are
+        refused."""
         d = self.to_dict()
         d.pop("name")
+        # `extra` holds user notes, not physics; it is hashed as empty so that the hashes of
+        # existing configs (all with extra = {}) stay as they were.
+        d["extra"] = {}
         blob = json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 

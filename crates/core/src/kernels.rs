@@ -209,19 +209,25 @@ dispatched! {
 
 /// Whether every value of `x` is finite (no early exit, so that it vectorises).
 pub fn all_finite(x: &[f32]) -> bool {
+    all_within(x, f32::MAX)
+}
+
+/// Whether every `|x[i]| <= limit` (false for NaN; one pass).
+pub fn all_within(x: &[f32], limit: f32) -> bool {
     let mut ok = true;
-    all_finite_into(x, std::slice::from_mut(&mut ok));
+    all_within_into(x, limit, std::slice::from_mut(&mut ok));
     ok
 }
 
 dispatched! {
-    fn all_finite_into(x: &[f32], ok: &mut [bool]) {
-        // |v| < inf is false for NaN and +-inf; count the failures in blocks.
+    fn all_within_into(x: &[f32], limit: f32, ok: &mut [bool]) {
+        // !(|v| <= limit) is true for NaN, +-inf and values beyond the limit; count the
+        // failures in blocks.
         let mut bad = 0u32;
         for c in x.chunks(64) {
             let mut b = 0u32;
             for v in c {
-                b += u32::from(v.abs() >= f32::INFINITY || v.is_nan());
+                b += u32::from(!(v.abs() <= limit));
             }
             bad += b;
         }
@@ -230,22 +236,22 @@ dispatched! {
 }
 
 /// `out[i] = x[i] as f32` (round to nearest; beyond the `f32` range: infinite), and whether
-/// every converted value is finite (one pass).
-pub fn f64_to_f32(x: &[f64], out: &mut [f32]) -> bool {
+/// every converted value has `|out[i]| <= limit` (false for NaN; one pass).
+pub fn f64_to_f32(x: &[f64], out: &mut [f32], limit: f32) -> bool {
     let mut ok = true;
-    f64_to_f32_into(x, out, std::slice::from_mut(&mut ok));
+    f64_to_f32_into(x, out, limit, std::slice::from_mut(&mut ok));
     ok
 }
 
 dispatched! {
-    fn f64_to_f32_into(x: &[f64], out: &mut [f32], ok: &mut [bool]) {
+    fn f64_to_f32_into(x: &[f64], out: &mut [f32], limit: f32, ok: &mut [bool]) {
         let mut bad = 0u32;
         for (oc, xc) in out.chunks_mut(64).zip(x.chunks(64)) {
             let mut b = 0u32;
             for (o, &v) in oc.iter_mut().zip(xc) {
                 let f = v as f32;
                 *o = f;
-                b += u32::from(f.abs() >= f32::INFINITY || f.is_nan());
+                b += u32::from(!(f.abs() <= limit));
             }
             bad += b;
         }
@@ -285,15 +291,20 @@ mod tests {
     fn f64_to_f32_converts_and_finds_every_bad_value() {
         let x: Vec<f64> = (0..1000).map(|i| (i as f64 * 0.37).sin() * 1e3).collect();
         let mut out = vec![0f32; 1000];
-        assert!(f64_to_f32(&x, &mut out));
+        assert!(f64_to_f32(&x, &mut out, f32::MAX));
         assert!(out.iter().zip(&x).all(|(&o, &v)| o == v as f32));
         for bad in [f64::NAN, f64::INFINITY, -1e300, 1e39] {
             for i in [0usize, 63, 64, 999] {
                 let mut y = x.clone();
                 y[i] = bad;
-                assert!(!f64_to_f32(&y, &mut out), "{bad} at {i}");
+                assert!(!f64_to_f32(&y, &mut out, f32::MAX), "{bad} at {i}");
             }
         }
+        // A range limit: |x| <= 1e3 holds, <= 999 does not.
+        assert!(f64_to_f32(&x, &mut out, 1e3));
+        assert!(!f64_to_f32(&x, &mut out, 999.0));
+        assert!(all_within(&out, 1e3) && !all_within(&out, 999.0));
+        assert!(!all_within(&[0.0, f32::NAN], 1e3));
     }
 
     #[test]
@@ -337,6 +348,30 @@ mod tests {
             x += 0.0137;
         }
         assert!(worst < 2e-6, "worst abs error {worst}");
+    }
+
+    /// Over the whole phase range the sensor accepts ([`crate::odwfs::MAX_PHASE_RAD`]), sin and
+    /// cos stay within a few ulp of 1 of the float64 values of the float32 input.
+    #[test]
+    fn sincos_is_accurate_up_to_the_phase_limit() {
+        let lim = crate::odwfs::MAX_PHASE_RAD;
+        let mut worst = 0f64;
+        let mut k = 0u32;
+        loop {
+            let x = -lim + k as f32 * 0.0731;
+            if x > lim {
+                break;
+            }
+            for v in [x, lim, -lim] {
+                let (s, c) = sincos(v);
+                let xf = v as f64;
+                worst = worst
+                    .max((s as f64 - xf.sin()).abs())
+                    .max((c as f64 - xf.cos()).abs());
+            }
+            k += 1;
+        }
+        assert!(worst < 2e-6, "worst abs error {worst} within +-{lim} rad");
     }
 
     #[test]

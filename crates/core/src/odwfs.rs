@@ -55,6 +55,27 @@ use rustfft::{Fft, FftPlanner};
 use std::f64::consts::{PI, TAU};
 use std::sync::Arc;
 
+/// The largest pupil phase magnitude (rad) the sensor accepts. Its sine/cosine kernel
+/// ([`kernels::sincos`]) is accurate to a few ulp up to here (tested) and degrades beyond
+/// (~8000 rad); there float32 itself resolves the phase only to 2.4e-4 rad. Larger phases
+/// are refused, not silently mis-modelled (a constant 5e7 rad once gave 4.8x the input light).
+pub const MAX_PHASE_RAD: f32 = 4096.0;
+
+/// The error for a phase that failed [`kernels::all_within`]`(phase, MAX_PHASE_RAD)`.
+pub(crate) fn phase_range_error(phase: &[f32]) -> Error {
+    if phase.iter().any(|v| !v.is_finite()) {
+        return Error::NonFinite("phase");
+    }
+    let worst = phase.iter().fold(0f32, |m, v| m.max(v.abs()));
+    Error::value(
+        "phase",
+        format!(
+            "values up to {worst:e} rad: beyond +-{MAX_PHASE_RAD} rad, the sine/cosine kernel's \
+             accurate range (remove the piston, or wrap the phase modulo 2 pi)"
+        ),
+    )
+}
+
 /// The g-ODWFS forward model for one configuration (immutable; share it between threads).
 pub struct Odwfs {
     n: usize,
@@ -646,9 +667,9 @@ impl Odwfs {
         ws: &mut OdwfsWorkspace,
         out: &mut [f32],
     ) -> Result<()> {
-        if !kernels::all_finite(phase) {
+        if !kernels::all_within(phase, MAX_PHASE_RAD) {
             self.check_phase(phase)?;
-            return Err(Error::NonFinite("phase"));
+            return Err(phase_range_error(phase));
         }
         self.pupil_images_of_finite(phase, ws, out)
     }
@@ -849,8 +870,8 @@ impl Odwfs {
     /// input light per focal pixel (before the filters and the beam split).
     pub fn focal_intensity(&self, phase: &[f32], ws: &mut OdwfsWorkspace) -> Result<Vec<f32>> {
         self.check_phase(phase)?;
-        if !kernels::all_finite(phase) {
-            return Err(Error::NonFinite("phase"));
+        if !kernels::all_within(phase, MAX_PHASE_RAD) {
+            return Err(phase_range_error(phase));
         }
         // Diagnostics only: the strip path's workspace lacks the general path's buffers, so
         // allocate them here (this function allocates anyway).

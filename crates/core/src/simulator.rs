@@ -247,9 +247,9 @@ impl Simulator {
         if phase.len() != n2 {
             return Err(Error::shape("phase", n2, phase.len()));
         }
-        // One pass converts and checks finiteness (then not checked again by the sensor).
-        if !kernels::f64_to_f32(phase, &mut ws.phase) {
-            return Err(Error::NonFinite("phase"));
+        // One pass converts and checks the range (then not checked again by the sensor).
+        if !kernels::f64_to_f32(phase, &mut ws.phase, crate::odwfs::MAX_PHASE_RAD) {
+            return Err(crate::odwfs::phase_range_error(&ws.phase));
         }
         self.wfs
             .pupil_images_of_finite(&ws.phase, &mut ws.wfs, &mut ws.images)?;
