@@ -281,10 +281,11 @@ def test_force_redoes_the_stage_and_downstream(chain: tuple[Path, R.RunResult, f
         "alpha_scan": "ran",
         "table2": "ran",
         "fig7": "ran",
+        "outer_scale": "skipped",
         "report": "ran",
     }
     after = stamps(out)
-    for s in ("dataset", "mvm", "train", "fig5", "fitting"):
+    for s in ("dataset", "mvm", "train", "fig5", "fitting", "outer_scale"):
         assert after[s] == before[s]
     for s in ("alpha_scan", "table2", "fig7", "report"):
         assert after[s]["run_id"] != before[s]["run_id"]
@@ -418,6 +419,10 @@ def test_plan_settings_from_the_command_line() -> None:
     ho = q.with_setting('dataset_highorder={"fraction": 0.25, "r0_range_m": [0.1, 0.4]}')
     assert ho.dataset_highorder == {"fraction": 0.25, "r0_range_m": [0.1, 0.4]}
     assert ho.with_setting("dataset_highorder=null").dataset_highorder is None
+    assert p.with_setting("outer_scale_check_m=null").outer_scale_check_m is None
+    assert p.with_setting('modes=["cnn+mvm"]').modes == ("cnn+mvm",)
+    with pytest.raises(ValueError, match="plan modes"):
+        p.with_setting('modes=["cnn", "mlp"]')
     assert q.with_setting("fig7_photons=[1e4, 1e6]").fig7_photons == (1e4, 1e6)
     for bad, msg in [
         ("epochs=many", "expected a int"),
@@ -442,6 +447,22 @@ def test_fitting_stage_reports_every_model(chain: tuple[Path, R.RunResult, float
     assert len((out / "csv" / "fitting.csv").read_text().splitlines()) == 1 + len(rows)
     results = json.loads((out / "results.json").read_text())
     assert len(results["fitting_check"]["rows"]) == 2 * 3  # CNN, CNN+MVM x 3 r0
+
+
+@needs_training
+def test_outer_scale_rows_pair_with_table2(chain: tuple[Path, R.RunResult, float]) -> None:
+    out, _res, _ = chain
+    rows = json.loads((out / "outer_scale" / "results.json").read_text())["rows"]
+    plan = tiny_plan()
+    assert {(r["r0_cm"], r["v_ms"]) for r in rows} == {(20.0, 5.0), (10.0, 5.0)}
+    assert all(r["outer_scale_m"] == 1e4 and r["runs"] == plan.runs for r in rows)
+    t2 = json.loads((out / "table2" / "results.json").read_text())["rows"]
+    mvm = {r["r0_cm"]: r for r in t2 if r["reconstructor"] == R.MVM}
+    # Another outer scale is another atmosphere (different low orders): different Strehls.
+    assert all(r["per_run_pct"] != mvm[r["r0_cm"]]["per_run_pct"] for r in rows)
+    report = (out / "report.md").read_text()
+    assert "## Does the outer scale matter?" in report
+    assert plan.replace(outer_scale_check_m=None).outer_scale_conditions() == []
 
 
 @needs_training

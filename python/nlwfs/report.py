@@ -445,6 +445,42 @@ def _fitting_section(add: Callable[[str], None], rows: list, check: dict, plan: 
         add("")
 
 
+def _outer_scale_section(
+    add: Callable[[str], None], outer: list[dict[str, Any]], t2: list[dict[str, Any]], cfg: Any
+) -> None:
+    """The MVM rows of Table 2 beside the same runs with another outer scale."""
+    l0s = sorted({float(r["outer_scale_m"]) for r in outer})
+    add("## Does the outer scale matter? MVM rows with another L0\n")
+    add(
+        f"The paper-rule MVM of Table 2 (outer scale L0 = {cfg.outer_scale_m:g} m, this "
+        f"preset's) against the same runs and seeds with L0 = "
+        f"{', '.join(f'{x:g}' for x in l0s)} m (the paper used hcipy's defaults). Paired "
+        "difference: mean over runs of (other L0 - this L0), with its standard error.\n"
+    )
+    base = {
+        (r["beta"], float(r["r0_cm"]), float(r["v_ms"])): r for r in t2 if r["reconstructor"] == MVM
+    }
+    add(f"| beta | r0 (cm) | v (m/s) | L0 = {cfg.outer_scale_m:g} m | L0 = other | difference |")
+    add("|---|---|---|---|---|---|")
+    for r in sorted(outer, key=lambda r: (_beta_value(r["beta"]), -r["r0_cm"], r["v_ms"])):
+        b = base.get((r["beta"], float(r["r0_cm"]), float(r["v_ms"])))
+        if b is None:
+            continue
+        d = "-"
+        pa = np.asarray(r.get("per_run_pct") or [])
+        pb = np.asarray(b.get("per_run_pct") or [])
+        if pa.size == pb.size and pa.size > 1:
+            diff = pa - pb
+            d = f"{diff.mean():+.1f} +- {diff.std(ddof=1) / math.sqrt(diff.size):.1f}"
+        add(
+            f"| {r['beta']} | {r['r0_cm']:g} | {r['v_ms']:g} | "
+            f"{_pm(b['strehl_mean_pct'], b['strehl_std_pct'])} | "
+            f"{_pm(r['strehl_mean_pct'], r['strehl_std_pct'])} (L0 {r['outer_scale_m']:g} m) | "
+            f"{d} |"
+        )
+    add("")
+
+
 def machine_info() -> dict[str, Any]:
     """CPU model, cores, memory, OS, Python and nlwfs versions of this machine."""
     from . import __version__
@@ -497,6 +533,7 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
     cfg = plan.base_config()
     fig5 = (_read_json(out / "fig5" / "results.json") or {}).get("rows", [])
     fitting = (_read_json(out / "fitting" / "results.json") or {}).get("rows", [])
+    outer = (_read_json(out / "outer_scale" / "results.json") or {}).get("rows", [])
     fit_check = check_fitting(fitting)
     scan = _read_json(out / "alpha_scan" / "results.json") or {"rows": [], "best": {}}
     t2 = (_read_json(out / "table2" / "results.json") or {}).get("rows", [])
@@ -554,6 +591,22 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
         "per_run_pct",
     ]
     _write_csv(csvd / "table2.csv", t2, loop_cols)
+    _write_csv(
+        csvd / "outer_scale.csv",
+        outer,
+        [
+            "beta",
+            "r0_cm",
+            "v_ms",
+            "outer_scale_m",
+            "alpha",
+            "strehl_mean_pct",
+            "strehl_std_pct",
+            "runs",
+            "iterations",
+            "per_run_pct",
+        ],
+    )
     _write_csv(
         csvd / "fitting.csv",
         fitting,
@@ -670,6 +723,7 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
         "fig5": fig5,
         "fitting": fitting,
         "fitting_check": fit_check,
+        "outer_scale": outer,
         "alpha_scan": scan,
         "table2": t2,
         "fig7": f7_all,
@@ -694,6 +748,7 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
         backends,
         fitting,
         fit_check,
+        outer,
     )
     atomic_write_bytes(out / "report.md", md.encode())
     return {
@@ -724,6 +779,7 @@ def _markdown(
     backends: list[str],
     fitting: list[dict[str, Any]] | None = None,
     fit_check: dict[str, Any] | None = None,
+    outer: list[dict[str, Any]] | None = None,
 ) -> str:
     L: list[str] = []
     add = L.append
@@ -899,8 +955,11 @@ def _markdown(
                 )
             add("")
 
+    if outer and t2:
+        _outer_scale_section(add, outer, t2, cfg)
+
     if f7:
-        add("## Fig. 7: Strehl (%) vs photon flux, beta = 1/3\n")
+        add(f"## Fig. 7: Strehl (%) vs photon flux, beta = {beta_label(plan.fig7_beta)}\n")
         add(
             "MVM: alpha by the paper's rule at each flux; tuned MVM: best closed-loop alpha at "
             "each flux; CNN+MVM: the network trained at "

@@ -176,6 +176,10 @@ class Plan:
     iterations: int = 1000
     last: int = 100
     loop_seed: int = 0
+    #: Stage outer_scale: the MVM rows of Table 2 at these r0 again with this outer scale (m;
+    #: the paper used hcipy's defaults, the presets L0 = 40 m); None skips the check.
+    outer_scale_check_m: float | None = 1e4
+    outer_scale_r0_cm: tuple[float, ...] = (20.0, 10.0)
     # The tuned MVM: alpha = factor x (paper-rule alpha), scanned in closed loop.
     alpha_factors: tuple[float, ...] = (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0)
     scan_runs: int = 5
@@ -224,8 +228,8 @@ class Plan:
         )
         if old is None and isinstance(val, dict):
             ok = True
-        if isinstance(old, dict) and val is None:
-            ok = True
+        if val is None and "None" in str(fields[k].type):
+            ok = True  # an optional setting switched off
         if not ok:
             raise ValueError(
                 f"--plan {k}: expected a {type(old).__name__} like {old!r}, got {val!r}"
@@ -249,6 +253,13 @@ class Plan:
     def conditions(self) -> list[tuple[float, float, float]]:
         """Table 2 conditions (beta, r0 cm, v m/s)."""
         return [(b, r, v) for b in self.table2_betas for r in self.r0_cm for v in self.wind_ms]
+
+    def outer_scale_conditions(self) -> list[tuple[float, float, float]]:
+        """The Table 2 conditions (beta, r0 cm, v m/s) whose MVM row is rerun with the outer
+        scale ``outer_scale_check_m`` (none when it is None)."""
+        if self.outer_scale_check_m is None:
+            return []
+        return [c for c in self.conditions() if c[1] in self.outer_scale_r0_cm]
 
     def fig7_fluxes(self) -> list[float]:
         """Fig. 7 fluxes that need their own runs (the configured flux comes from Table 2
@@ -287,6 +298,8 @@ class Plan:
         scan = (n_cond + n_f7) * len(self.alpha_factors) * self.scan_runs * it * mvm_ms
         t2 = n_cond * self.runs * it * (2 * mvm_ms + 2 * cnn_ms)
         f7 = n_f7 * self.runs * it * (2 * mvm_ms + cnn_ms)
+        n_l0 = len(self.outer_scale_conditions())
+        l0 = n_l0 * self.runs * it * mvm_ms
         fig5 = len(self.fig5_betas) * len(self.fig5_rms) * self.fig5_wavefronts
         return {
             "dataset": nb * self.samples * c.get("dataset_ms", 0) / 1e3 / cores,
@@ -302,6 +315,7 @@ class Plan:
             "alpha_scan": scan / 1e3 / cores,
             "table2": t2 / 1e3 / cores,
             "fig7": f7 / 1e3 / cores,
+            "outer_scale": l0 / 1e3 / cores,
             "report": 10.0,
         }
 
@@ -1514,6 +1528,60 @@ def fig7_tasks(ctx: Context) -> list[dict[str, Any]]:
     return _loop_tasks(ctx, "fig7", conds, (MVM, MVM_TUNED, CNN_MVM))
 
 
+def outer_scale_tasks(ctx: Context) -> list[dict[str, Any]]:
+    """The paper-rule MVM in the Table 2 conditions of :meth:`Plan.outer_scale_conditions` with
+    the outer scale ``Plan.outer_scale_check_m`` (the same seeds and runs as Table 2, so the
+    difference to Table 2's MVM row is paired)."""
+    p = ctx.plan
+    tasks = []
+    for b, r, v in p.outer_scale_conditions():
+        l0 = float(p.outer_scale_check_m)  # type: ignore[arg-type]
+        cfg = _loop_config(p, b, r, v).replace(outer_scale_m=l0)
+        key = f"{_cond_key(b, r, v, p.base_config().photons)}_L0{l0:g}"
+        spec = {"kind": "mvm", "mvm": str(_mvm_path(ctx, b))}
+        tasks.append(
+            {
+                "id": f"{key}_MVM",
+                "params": {
+                    "beta": beta_label(b),
+                    "r0_cm": r,
+                    "v_ms": v,
+                    "photons": p.base_config().photons,
+                    "reconstructor": MVM,
+                    "outer_scale_m": l0,
+                    "condition": key,
+                },
+                "config": cfg.to_json(),
+                "rec": spec,
+                "runs": p.runs,
+                "seed": p.loop_seed,
+                "photons": None,
+                "last": p.last,
+                "out": str(ctx.path("outer_scale", "tasks", f"{key}_MVM.npz")),
+            }
+        )
+    return tasks
+
+
+def stage_outer_scale(ctx: Context) -> dict[str, Any]:
+    tasks = outer_scale_tasks(ctx)
+    res = _run_grid(ctx, tasks, "task") if tasks else []
+    rows = [
+        {
+            **r["params"],
+            "alpha": _paper_alpha(r["rec"]["mvm"]),
+            "strehl_mean_pct": r["summary"]["strehl_mean_pct"],
+            "strehl_std_pct": r["summary"]["strehl_std_pct"],
+            "per_run_pct": r["per_run_pct"],
+            "runs": r["runs"],
+            "iterations": r["iterations"],
+        }
+        for r in res
+    ]
+    atomic_write_json(ctx.path("outer_scale", "results.json"), {"rows": rows})
+    return {"tasks": len(tasks), "rows": len(rows)}
+
+
 def _grid_rows(ctx: Context, stage: str, res: list[dict[str, Any]]) -> list[dict[str, Any]]:
     best = _best_alphas(ctx)
     rows = []
@@ -1679,8 +1747,26 @@ STAGES: tuple[Stage, ...] = (
         "photon-flux sweep (paper Fig. 7)",
     ),
     Stage(
+        "outer_scale",
+        ("mvm",),
+        (*_LOOP_FIELDS, "runs", "loop_seed", "outer_scale_check_m", "outer_scale_r0_cm"),
+        ("outer_scale",),
+        stage_outer_scale,
+        "MVM rows with another outer scale (does L0 matter?)",
+    ),
+    Stage(
         "report",
-        ("dataset", "mvm", "train", "fig5", "fitting", "alpha_scan", "table2", "fig7"),
+        (
+            "dataset",
+            "mvm",
+            "train",
+            "fig5",
+            "fitting",
+            "alpha_scan",
+            "table2",
+            "fig7",
+            "outer_scale",
+        ),
         ("last",),
         ("report.md", "figures", "csv", "results.json"),
         stage_report,
