@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from . import _native
 from ._args import integer
+from ._memory import require
 from .config import Config
 
 __all__ = ["LoopResult", "closed_loop"]
@@ -139,6 +140,8 @@ def closed_loop(
         ph = float(ph)
         if not np.isfinite(ph) or ph <= 0 or ph > 1e18:
             raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
+    # Strehl and RMS traces (float64) in the core, their NumPy copies and the concatenation.
+    require(runs * config.iterations * 8 * 2 * 3, f"closed_loop of {runs} x {config.iterations}")
     kind, obj = _native_reconstructor(reconstructor, config)
     name = getattr(reconstructor, "name", None) or (
         reconstructor if isinstance(reconstructor, str) else kind

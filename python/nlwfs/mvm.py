@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _native
 from ._args import integer
+from ._memory import require
 from .config import Config
 from .simulator import Simulator
 
@@ -78,6 +79,10 @@ class Mvm:
             al = [float(a) for a in np.asarray(alphas, dtype=float).ravel()]
             if not al or any(not np.isfinite(a) or a < 0 for a in al):
                 raise ValueError("`alphas` must be finite non-negative numbers")
+        nm, na = simulator.num_measurements, simulator.num_actuators
+        # float64: the validation set and its products, the interaction matrix and the
+        # reconstructor with their factorisation.
+        require(8 * (2 * n_val * (nm + 2 * na) + 4 * nm * na + 3 * na * na), "Mvm.calibrate")
         native = _native.Mvm.calibrate(
             simulator._sim,
             None if ph is None else float(ph),

@@ -9,7 +9,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _native
 from ._args import U64_MAX, integer
+from ._memory import require
 from .config import Config
+
+
+def _workspace_bytes(n: int, m: int) -> int:
+    """An upper estimate of one sensor workspace (plan, buffers) for an ``n`` px pupil and ``m``
+    px images: 35 bytes per pixel of each measured at 2048 / 2048 px (297 MB), doubled."""
+    return 70 * (n * n + m * m)
+
 
 __all__ = ["Simulator"]
 
@@ -60,6 +68,8 @@ class Simulator:
         if not isinstance(config, Config):
             raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
         self.config = config
+        n, m = config.pupil_pixels, config.output_pixels
+        require(_workspace_bytes(n, m), f"a Simulator of {n} px pupil, {m} px images")
         self._sim = _native.Simulator(config.core_json())
         self.num_actuators: int = self._sim.num_actuators
         self.num_measurements: int = self._sim.num_measurements
@@ -128,6 +138,11 @@ class Simulator:
         a = np.asarray(coeffs)
         if a.ndim != 2:
             raise ValueError(f"`coeffs` must have shape (B, {self.num_actuators}), got {a.shape}")
+        n, m = self.config.pupil_pixels, self.config.output_pixels
+        require(
+            a.shape[0] * 2 * m * m * 4 + _native.num_threads() * _workspace_bytes(n, m),
+            f"measure_batch of {a.shape[0]} frames",
+        )
         c = _as_f32(a, "coeffs", (a.shape[0], self.num_actuators))
         # Stream indices first_index .. first_index + B - 1 must not wrap around.
         first_index = integer("first_index", first_index, 0, U64_MAX - max(0, a.shape[0] - 1))
