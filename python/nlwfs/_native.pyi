@@ -1,7 +1,21 @@
 """Type stubs of the Rust extension module (crates/pyext)."""
 
+from typing import final
+
 import numpy as np
 from numpy.typing import NDArray
+
+__all__ = [
+    "Simulator",
+    "Mvm",
+    "Reconstructor",
+    "validate_config",
+    "num_threads",
+    "cpu_features",
+    "cnn_metadata",
+    "closed_loop_runs",
+    "__version__",
+]
 
 __version__: str
 
@@ -18,8 +32,9 @@ def closed_loop_runs(
     photons: float | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.uint64]]: ...
 
+@final
 class Simulator:
-    def __init__(self, config_json: str) -> None: ...
+    def __new__(cls, config_json: str) -> Simulator: ...
     @property
     def num_actuators(self) -> int: ...
     @property
@@ -54,6 +69,7 @@ class Simulator:
     def map_to_vector(self, maps: NDArray[np.float32]) -> NDArray[np.float32]: ...
     def vector_to_map(self, vectors: NDArray[np.float32]) -> NDArray[np.float32]: ...
 
+@final
 class Mvm:
     @staticmethod
     def calibrate(
@@ -99,15 +115,16 @@ class Mvm:
 
 def cnn_metadata(path: str) -> dict[str, str]: ...
 
+@final
 class Reconstructor:
-    def __init__(
-        self,
+    def __new__(
+        cls,
         n: int,
         model_path: str | None,
         mvm: Mvm | None,
         precision: str = "fp32",
         threads: int = 1,
-    ) -> None: ...
+    ) -> Reconstructor: ...
     @property
     def mode(self) -> str: ...
     @property
