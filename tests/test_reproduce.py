@@ -444,6 +444,8 @@ def test_fitting_stage_reports_every_model(chain: tuple[Path, R.RunResult, float
     assert all(r["screens"] == tiny_plan().fitting_screens for r in rows)
     report = (out / "report.md").read_text()
     assert "## Fitting-error test (loop safety)" in report and "Fitting-error test: " in report
+    # The tiny plan is not the quick preset's: the report says which entries differ.
+    assert "This run changed the preset's plan" in report and "`samples` = `192`" in report
     assert len((out / "csv" / "fitting.csv").read_text().splitlines()) == 1 + len(rows)
     results = json.loads((out / "results.json").read_text())
     assert len(results["fitting_check"]["rows"]) == 2 * 3  # CNN, CNN+MVM x 3 r0

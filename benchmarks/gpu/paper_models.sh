@@ -43,11 +43,18 @@ $PY -m nlwfs reproduce --preset "$PRESET" --stages train --out "$RUN" --device "
   --plan 'dataset_highorder={"fraction": 0.25, "r0_range_m": [0.1, 0.4]}' --no-progress \
   2>&1 | tee "$OUT/reproduce.log"
 echo "wall $(( $(date +%s) - start )) s" | tee -a "$OUT/reproduce.log"
-# Back: the four Table 2 models (14 MB each at paper size) and one archive of the small files.
-for f in "$RUN"/models/b1-3_cnn.safetensors "$RUN"/models/b1-3_cnn_mvm.safetensors \
-         "$RUN"/models/b1_cnn.safetensors "$RUN"/models/b1_cnn_mvm.safetensors; do
-  [ -f "$f" ] && cp "$f" "$OUT/"
-done
+# Back: the four Table 2 models (14 MB each at paper size) as a shipped-models folder
+# (manifest.json with config and MVM hashes, histories; `nlwfs reproduce --models`), and one
+# archive of the small files.
+GPU_NAME=$($PY -c "import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'CPU')")
+set -- "$RUN"/models/b1-3_cnn.safetensors "$RUN"/models/b1-3_cnn_mvm.safetensors \
+       "$RUN"/models/b1_cnn.safetensors "$RUN"/models/b1_cnn_mvm.safetensors
+have=(); for f in "$@"; do [ -f "$f" ] && have+=("$f"); done
+if [ ${#have[@]} -gt 0 ]; then
+  $PY -m nlwfs models pack "${have[@]}" --out "$OUT/models-paper" --preset "$PRESET" \
+    --trained-on "$GPU_NAME ($DEVICE), $(nproc) cores" \
+    --notes "benchmarks/gpu/paper_models.sh: EPOCHS=$EPOCHS LR_STEP=$LR_STEP SAMPLES=$SAMPLES"
+fi
 tar -czf "$OUT/records.tar.gz" --exclude='*.safetensors' --exclude='*.ckpt.pt' -C "$RUN" \
   models stages
 ls -la "$OUT"

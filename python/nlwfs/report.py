@@ -154,6 +154,18 @@ def check_findings(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return {"claims": claims, "pass": bool(main) and all(c["pass"] for c in main)}
 
 
+def _plan_changes(plan: Plan) -> dict[str, Any]:
+    """The plan entries that differ from the preset's own plan (``nlwfs.reproduce.PLANS``)."""
+    from .reproduce import PLANS
+
+    ref = PLANS.get(plan.preset)
+    if ref is None:
+        return {}
+    a, b = plan.to_dict(), ref.to_dict()
+    skip = {"description", "device", "models"}
+    return {k: a[k] for k in a if k not in skip and a[k] != b.get(k)}
+
+
 def _verdict(details: Sequence[dict[str, Any]]) -> bool | None:
     """A claim holds when it holds in every condition; None when no condition could be checked
     (e.g. the CNN alone was not trained: ``Plan.modes``)."""
@@ -785,6 +797,13 @@ def _markdown(
     add = L.append
     add(f"# nlwfs reproduce: Landman & Haffert 2020, preset `{plan.preset}`\n")
     add(f"Plan: {plan.description}.\n")
+    changed = _plan_changes(plan)
+    if changed:
+        add(
+            "**This run changed the preset's plan** (so it is not the preset's full run): "
+            + "; ".join(f"`{k}` = `{json.dumps(v, default=str)}`" for k, v in changed.items())
+            + ".\n"
+        )
     verdict = "PASS" if findings.get("pass") else "FAIL"
     add(f"**Findings: {verdict}** (details in [Findings](#findings)).\n")
     if fit_check and fit_check.get("rows"):
