@@ -93,3 +93,11 @@ def test_extra_notes_do_not_change_the_hash():
     report = Path(__file__).resolve().parents[1] / "docs" / "quick-run" / "report.md"
     if report.exists():
         assert f"hash `{base.hash()}`" in report.read_text()
+
+
+def test_config_json_that_is_not_an_object_is_a_value_error():
+    """Found by tests/test_dataset_fuzz.py: a dataset whose stored config was the JSON text "0"
+    raised TypeError from deep inside."""
+    for text in ("0", "[1, 2]", '"paper"', "null", "{", ""):
+        with pytest.raises(ValueError, match="config"):
+            nlwfs.Config.from_json(text)

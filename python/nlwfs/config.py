@@ -96,12 +96,18 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
+        if not isinstance(d, dict):
+            raise ValueError(f"a config must be a JSON object / dict, got {type(d).__name__}")
         _check_names(d)
         return cls(**d)
 
     @classmethod
     def from_json(cls, s: str) -> Config:
-        return cls.from_dict(json.loads(s))
+        try:
+            d = json.loads(s)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"cannot parse config JSON: {e}") from None
+        return cls.from_dict(d)
 
     # -- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

@@ -627,17 +627,28 @@ impl Mvm {
     pub fn load(path: impl AsRef<Path>, expected_config: Option<&SimConfig>) -> Result<Self> {
         let path = path.as_ref();
         let pstr = path.display().to_string();
-        let bad = |reason: String| Error::Format {
-            path: pstr.clone(),
-            reason,
-        };
         let bytes = std::fs::read(path).map_err(|source| Error::Io {
             path: pstr.clone(),
             source,
         })?;
-        let (_, header) = SafeTensors::read_metadata(&bytes)
+        Self::from_bytes(&bytes, &pstr, expected_config)
+    }
+
+    /// [`Mvm::load`] of a file's bytes; `source` names it in errors. Any byte string gives
+    /// `Ok` or `Err`, never a panic (fuzzed: `fuzz/fuzz_targets/mvm_loader.rs`).
+    pub fn from_bytes(
+        bytes: &[u8],
+        source: &str,
+        expected_config: Option<&SimConfig>,
+    ) -> Result<Self> {
+        let pstr = source.to_string();
+        let bad = |reason: String| Error::Format {
+            path: pstr.clone(),
+            reason,
+        };
+        let (_, header) = SafeTensors::read_metadata(bytes)
             .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
-        let st = SafeTensors::deserialize(&bytes)
+        let st = SafeTensors::deserialize(bytes)
             .map_err(|e| bad(format!("not a safetensors file: {e}")))?;
         let empty = HashMap::new();
         let meta = header.metadata().as_ref().unwrap_or(&empty);
