@@ -221,13 +221,12 @@ pub fn all_within(x: &[f32], limit: f32) -> bool {
 
 dispatched! {
     fn all_within_into(x: &[f32], limit: f32, ok: &mut [bool]) {
-        // !(|v| <= limit) is true for NaN, +-inf and values beyond the limit; count the
-        // failures in blocks.
+        // True for NaN, +-inf and values beyond the limit; count the failures in blocks.
         let mut bad = 0u32;
         for c in x.chunks(64) {
             let mut b = 0u32;
             for v in c {
-                b += u32::from(!(v.abs() <= limit));
+                b += u32::from((v.abs() > limit) | v.is_nan());
             }
             bad += b;
         }
@@ -251,7 +250,7 @@ dispatched! {
             for (o, &v) in oc.iter_mut().zip(xc) {
                 let f = v as f32;
                 *o = f;
-                b += u32::from(!(f.abs() <= limit));
+                b += u32::from((f.abs() > limit) | f.is_nan());
             }
             bad += b;
         }
