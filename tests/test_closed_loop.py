@@ -133,10 +133,13 @@ def test_exceptions_from_a_python_reconstructor_pass_through(exc):
     assert len(calls) == 3
 
 
-def test_ctrl_c_during_a_native_closed_loop_is_a_keyboard_interrupt(tmp_path):
+@pytest.mark.parametrize(("iterations", "runs"), [(400, 40), (3_000_000, 1)])
+def test_ctrl_c_during_a_native_closed_loop_is_a_keyboard_interrupt(tmp_path, iterations, runs):
     """Issue #27, item 3: Ctrl-C during closed_loop (fresh process, Mvm.load then closed_loop)
     became a PanicException ("Failed to access NumPy array API capsule") and was ignored until
-    the loop ended. Now a KeyboardInterrupt, raised after the batch of runs in flight."""
+    the loop ended. Now a KeyboardInterrupt within one loop iteration: the native runs poll a
+    cancel flag that the calling thread sets when Python's signal handler raises. The second
+    case is one run of 3,000,000 iterations (minutes), so only a prompt stop passes."""
     import signal
     import subprocess
     import sys
@@ -146,11 +149,11 @@ def test_ctrl_c_during_a_native_closed_loop_is_a_keyboard_interrupt(tmp_path):
     nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50).save(tmp_path / "m.safetensors")
     script = f"""
 import sys, nlwfs
-cfg = nlwfs.Config.preset("quick", iterations=400)
+cfg = nlwfs.Config.preset("quick", iterations={iterations})
 mvm = nlwfs.Mvm.load({str(tmp_path / "m.safetensors")!r})
 print("started", flush=True)
 try:
-    nlwfs.closed_loop(cfg, mvm, runs=40, seed=0, progress=False)
+    nlwfs.closed_loop(cfg, mvm, runs={runs}, seed=0, progress=False)
 except KeyboardInterrupt:
     print("interrupted", flush=True)
     sys.exit(7)
@@ -167,4 +170,4 @@ print("finished", flush=True)
     waited = time.perf_counter() - t0
     assert "PanicException" not in err, err[-2000:]
     assert p.returncode == 7 and "interrupted" in out, (p.returncode, out, err[-2000:])
-    assert waited < 20.0  # one batch of runs (40 runs take far longer)
+    assert waited < 10.0, waited  # the runs asked for take minutes

@@ -20,6 +20,7 @@ use crate::strehl::PupilMetrics;
 use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, Side};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// What a reconstructor sees at one loop step.
 #[derive(Debug, Clone, Copy)]
@@ -148,6 +149,7 @@ pub struct LoopRunner<'a> {
     cfg: SimConfig,
     metrics: PupilMetrics,
     photons: Option<f64>,
+    cancel: Option<&'a AtomicBool>,
 }
 
 impl<'a> LoopRunner<'a> {
@@ -177,7 +179,16 @@ impl<'a> LoopRunner<'a> {
             cfg: cfg.clone(),
             metrics: PupilMetrics::new(&amp),
             photons,
+            cancel: None,
         })
+    }
+
+    /// The runner with a cancel flag: every iteration of every run first reads `cancel` and,
+    /// once it is set (by another thread, e.g. one watching for Ctrl-C), the run stops with
+    /// [`Error::Cancelled`] within one iteration. One relaxed atomic load per iteration.
+    pub fn with_cancel(mut self, cancel: &'a AtomicBool) -> Self {
+        self.cancel = Some(cancel);
+        self
     }
 
     /// Run `cfg.iterations` steps of run number `run` of the experiment seeded by `seed`.
@@ -217,6 +228,9 @@ impl<'a> LoopRunner<'a> {
             clipped: 0,
         };
         for k in 0..iters {
+            if self.cancel.is_some_and(|f| f.load(Ordering::Relaxed)) {
+                return Err(Error::Cancelled);
+            }
             atm.phase_into(&mut residual)?;
             for (m, &v) in neg_c.iter_mut().zip(&c) {
                 *m = -v;
@@ -440,5 +454,48 @@ mod tests {
         let runner = LoopRunner::new(&sim, &cfg, None).unwrap();
         let t = runner.run(&mut Big, 0, 0).unwrap();
         assert_eq!(t.clipped, 5 * sim.num_actuators() as u64);
+    }
+
+    #[test]
+    fn a_set_cancel_flag_stops_every_run_within_one_iteration() {
+        let cfg = SimConfig {
+            iterations: 1_000_000,
+            ..small()
+        };
+        let sim = Simulator::new(&cfg).unwrap();
+        let cancel = AtomicBool::new(true);
+        let runner = LoopRunner::new(&sim, &cfg, None)
+            .unwrap()
+            .with_cancel(&cancel);
+        // A million iterations would take minutes: the set flag must stop the run at once.
+        let t = std::time::Instant::now();
+        assert!(matches!(runner.run(&mut Zero, 0, 0), Err(Error::Cancelled)));
+        assert!(t.elapsed().as_secs_f64() < 5.0);
+        // Set from another thread while the runs compute.
+        let cancel = AtomicBool::new(false);
+        let runner = LoopRunner::new(&sim, &cfg, None)
+            .unwrap()
+            .with_cancel(&cancel);
+        let res = std::thread::scope(|s| {
+            s.spawn(|| {
+                std::thread::sleep(std::time::Duration::from_millis(100));
+                cancel.store(true, Ordering::Relaxed);
+            });
+            runner.run_many(|| Ok(Box::new(Zero)), 0, 0, 2)
+        });
+        assert!(matches!(res, Err(Error::Cancelled)));
+        // An unset flag changes nothing: the same bits as a runner without one.
+        let cfg = small();
+        let flag = AtomicBool::new(false);
+        let a = LoopRunner::new(&sim, &cfg, None)
+            .unwrap()
+            .run(&mut Zero, 3, 1)
+            .unwrap();
+        let b = LoopRunner::new(&sim, &cfg, None)
+            .unwrap()
+            .with_cancel(&flag)
+            .run(&mut Zero, 3, 1)
+            .unwrap();
+        assert_eq!(a.strehl, b.strehl);
     }
 }

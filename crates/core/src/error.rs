@@ -29,6 +29,10 @@ pub enum Error {
     /// A file exists but its content is not what was expected.
     #[error("invalid file {path}: {reason}")]
     Format { path: String, reason: String },
+    /// The work was cancelled through its cancel flag (e.g. a Ctrl-C seen by the caller) before
+    /// it finished; nothing it would have returned is valid.
+    #[error("cancelled before it finished")]
+    Cancelled,
 }
 
 /// Result alias of the core crate.

@@ -22,6 +22,7 @@ use numpy::{
 use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyValueError};
 use pyo3::prelude::*;
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 fn to_py(e: Error) -> PyErr {
@@ -30,6 +31,7 @@ fn to_py(e: Error) -> PyErr {
             PyFileNotFoundError::new_err(e.to_string())
         }
         Error::Io { .. } => PyOSError::new_err(e.to_string()),
+        Error::Cancelled => pyo3::exceptions::PyKeyboardInterrupt::new_err(e.to_string()),
         _ => PyValueError::new_err(e.to_string()),
     }
 }
@@ -829,6 +831,55 @@ impl Reconstructor for PyReconstructor {
     }
 }
 
+/// Runs `work` without the GIL on a worker thread while this (the caller's) thread watches for
+/// Python signals every 20 ms: a Ctrl-C (or any signal handler that raises) sets the cancel flag
+/// that `work` polls, and its exception, e.g. `KeyboardInterrupt`, is what the call raises, within
+/// one loop iteration instead of after the whole computation (issue #27, item 3). Only the main
+/// thread runs Python's signal handlers; called elsewhere, `work` simply runs to its end. A panic in
+/// the worker becomes a `RuntimeError`, never an unwind across the FFI boundary.
+fn interruptible<T: Send>(
+    py: Python<'_>,
+    work: impl FnOnce(&AtomicBool) -> nlwfs_core::Result<T> + Send,
+) -> PyResult<T> {
+    use std::sync::mpsc;
+    use std::time::Duration;
+    let cancel = AtomicBool::new(false);
+    let mut raised: Option<PyErr> = None;
+    let joined = py.detach(|| {
+        std::thread::scope(|s| {
+            let (tx, rx) = mpsc::channel::<()>();
+            let cancel = &cancel;
+            let worker = s.spawn(move || {
+                let r = work(cancel);
+                let _ = tx.send(());
+                r
+            });
+            loop {
+                match rx.recv_timeout(Duration::from_millis(20)) {
+                    Err(mpsc::RecvTimeoutError::Timeout) if raised.is_none() => {
+                        if let Err(e) = Python::attach(|py| py.check_signals()) {
+                            raised = Some(e);
+                            cancel.store(true, Ordering::Relaxed);
+                        }
+                    }
+                    Err(mpsc::RecvTimeoutError::Timeout) => {}
+                    _ => break,
+                }
+            }
+            worker.join()
+        })
+    });
+    match joined {
+        Err(_) => Err(pyo3::exceptions::PyRuntimeError::new_err(
+            "internal error: the worker thread panicked",
+        )),
+        Ok(r) => match (r, raised) {
+            (_, Some(e)) => Err(e),
+            (r, None) => r.map_err(to_py),
+        },
+    }
+}
+
 type LoopArrays<'py> = (
     Bound<'py, PyArray2<f32>>,
     Bound<'py, PyArray2<f32>>,
@@ -853,9 +904,9 @@ fn closed_loop_runs<'py>(
     let iters = cfg.iterations;
     let no = cfg.output_pixels;
     let traces = match kind {
-        "oracle" => py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+        "oracle" => interruptible(py, |cancel| -> nlwfs_core::Result<Vec<LoopTrace>> {
             let sim = nlwfs_core::Simulator::new(&cfg)?;
-            let runner = LoopRunner::new(&sim, &cfg, photons)?;
+            let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
             let oracle = OracleReconstructor::new(&sim)?;
             runner.run_many(
                 || -> nlwfs_core::Result<Box<dyn Reconstructor>> { Ok(Box::new(oracle.clone())) },
@@ -871,7 +922,7 @@ fn closed_loop_runs<'py>(
             if m.mvm.n_act() == 0 {
                 return Err(PyValueError::new_err("empty MVM"));
             }
-            py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+            interruptible(py, |cancel| -> nlwfs_core::Result<Vec<LoopTrace>> {
                 let sim = nlwfs_core::Simulator::new(&cfg)?;
                 if sim.num_measurements() != m.mvm.n_meas() || sim.num_actuators() != m.mvm.n_act()
                 {
@@ -881,7 +932,7 @@ fn closed_loop_runs<'py>(
                         format!("{} x {}", m.mvm.n_act(), m.mvm.n_meas()),
                     ));
                 }
-                let runner = LoopRunner::new(&sim, &cfg, photons)?;
+                let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
                 runner.run_many(
                     || -> nlwfs_core::Result<Box<dyn Reconstructor>> {
                         Ok(Box::new(MvmLoop(m.fast.for_loop(&m.mvm)?)))
@@ -896,7 +947,7 @@ fn closed_loop_runs<'py>(
             let obj = obj.ok_or_else(|| PyValueError::new_err("missing reconstructor"))?;
             let r = obj.bind(py).cast::<PyRealtime>()?.clone();
             let spec = r.get().spec.with_threads(1).map_err(to_py)?;
-            py.detach(|| -> nlwfs_core::Result<Vec<LoopTrace>> {
+            interruptible(py, |cancel| -> nlwfs_core::Result<Vec<LoopTrace>> {
                 let sim = nlwfs_core::Simulator::new(&cfg)?;
                 if sim.output_pixels() != spec.n()
                     || sim.num_actuators() != spec.num_modes()
@@ -908,7 +959,7 @@ fn closed_loop_runs<'py>(
                         format!("{} modes, {} px", spec.num_modes(), spec.n()),
                     ));
                 }
-                let runner = LoopRunner::new(&sim, &cfg, photons)?;
+                let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
                 runner.run_many(
                     || -> nlwfs_core::Result<Box<dyn Reconstructor>> {
                         Ok(Box::new(spec.build()?))
@@ -943,19 +994,18 @@ fn closed_loop_runs<'py>(
                     return Err(e);
                 }
             }
-            res
+            res.map_err(to_py)
         }
         other => {
             return Err(PyValueError::new_err(format!(
                 "unknown reconstructor kind {other:?}"
             )))
         }
-    }
-    .map_err(to_py)?;
-    // A Ctrl-C that arrived while the runs computed without the GIL is raised here, as a
-    // KeyboardInterrupt, before any NumPy call: left pending, it broke NumPy's first C-API
-    // import in a fresh process into a PanicException (issue #27, item 3). `closed_loop` calls
-    // this per batch of runs, so the interrupt lands within one batch.
+    }?;
+    // A Ctrl-C that arrived after the runs' last poll is raised here, as a KeyboardInterrupt,
+    // before any NumPy call: left pending, it broke NumPy's first C-API import in a fresh
+    // process into a PanicException (issue #27, item 3). During the runs `interruptible` polls
+    // every 20 ms and stops them within one loop iteration.
     py.check_signals()?;
     let mut strehl = Vec::with_capacity(runs * iters);
     let mut rms = Vec::with_capacity(runs * iters);
