@@ -101,3 +101,25 @@ def test_config_json_that_is_not_an_object_is_a_value_error():
     for text in ("0", "[1, 2]", '"paper"', "null", "{", ""):
         with pytest.raises(ValueError, match="config"):
             nlwfs.Config.from_json(text)
+
+
+def test_numpy_scalars_accepted_and_non_finite_named():
+    """Issue #27 (messages): np.float32/np.int64 values were refused; NaN, inf and oversized
+    integers were reported as `invalid config field 'config': cannot parse config JSON`."""
+    import numpy as np
+
+    c = nlwfs.Config.preset("quick", iterations=np.int64(50), r0_m=np.float64(0.15))
+    assert c == nlwfs.Config.preset("quick", iterations=50, r0_m=0.15)
+    assert type(c.iterations) is int and type(c.r0_m) is float
+    assert nlwfs.Config.preset("quick", iterations=np.float64(50.0)).iterations == 50
+    for field, bad, msg in (
+        ("r0_m", float("nan"), "`r0_m` must be finite"),
+        ("gain", float("inf"), "`gain` must be finite"),
+        ("photons", np.float32("-inf"), "`photons` must be finite"),
+        ("iterations", 10**30, r"`iterations` must be <= 2\*\*63 - 1"),
+        ("iterations", float("nan"), "`iterations` must be finite"),
+        ("iterations", np.bool_(True), "`iterations` must be an integer"),
+        ("r0_m", np.bool_(True), "`r0_m` must be a number"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            nlwfs.Config.preset("quick", **{field: bad})

@@ -507,3 +507,43 @@ def test_store_without_checksums_still_opens_and_reads(
     ds = D.generate(tiny, N, path, seed=7, chunk_size=64, resume=True, progress=False)
     assert _inner_codecs(path, "measurements") == ["bytes", "blosc"]  # still its own codecs
     _assert_identical(ref, _arrays(ds))
+
+
+def test_resume_with_overwrite_is_refused(tiny, tmp_path, capsys):
+    """Issue #27 (messages): --resume with --overwrite silently replaced a store made with other
+    settings; the pair is now refused, in the API and on the command line."""
+    path = tmp_path / "d.zarr"
+    D.generate(tiny, 20, path, seed=1, chunk_size=16, progress=False)
+    token = D.open(path).metadata["store_token"]
+    with pytest.raises(ValueError, match="resume and overwrite exclude each other"):
+        D.generate(tiny, 30, path, seed=2, resume=True, overwrite=True, progress=False)
+    assert D.open(path).metadata["store_token"] == token
+    sets = [a for k, v in TINY.items() for a in ("--set", f"{k}={v}")]
+    argv = ["dataset", "generate", "--preset", "quick", *sets, "--samples", "30", "--out"]
+    with pytest.raises(SystemExit) as e:
+        cli.main([*argv, str(path), "--resume", "--overwrite", "--no-progress"])
+    assert e.value.code == 2 and "not allowed with" in capsys.readouterr().err
+    assert D.open(path).metadata["store_token"] == token
+
+
+def test_truncated_root_is_named_and_overwrite_replaces_it(tiny, tmp_path):
+    """Issue #27 (messages): a truncated root zarr.json was 'not an nlwfs dataset' and
+    --overwrite refused it too. Now it is named as damaged, resume refuses it, overwrite
+    replaces it; a folder without the dataset's own folders is still never deleted."""
+    path = tmp_path / "d.zarr"
+    D.generate(tiny, 20, path, seed=1, chunk_size=16, progress=False)
+    root = path / "zarr.json"
+    root.write_bytes(root.read_bytes()[:30])
+    with pytest.raises(ValueError, match="is damaged: its zarr.json cannot be parsed"):
+        D.open(path)
+    with pytest.raises(ValueError, match="damaged.*overwrite"):
+        D.generate(tiny, 20, path, seed=1, chunk_size=16, resume=True, progress=False)
+    ds = D.generate(tiny, 20, path, seed=1, chunk_size=16, overwrite=True, progress=False)
+    assert len(ds) == 20 and D.open(path).metadata["seed"] == 1
+    # The same truncated file in a folder that is not a store: refused, nothing deleted.
+    mine = tmp_path / "mine"
+    (mine / "measurements").mkdir(parents=True)
+    (mine / "zarr.json").write_bytes(b'{"zarr_format": 3, "no')
+    with pytest.raises(FileExistsError, match="not an nlwfs dataset"):
+        D.generate(tiny, 10, mine, overwrite=True, progress=False)
+    assert (mine / "zarr.json").exists()

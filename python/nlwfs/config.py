@@ -10,12 +10,18 @@ import dataclasses
 import hashlib
 import json
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from . import _native
 
 __all__ = ["Config", "PRESETS"]
+
+#: Integer fields are unsigned 64-bit in the core; larger values are refused by name here.
+_MAX_INT = 2**63 - 1
 
 
 @dataclass(frozen=True)
@@ -61,17 +67,32 @@ class Config:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if f.type in ("int",) or f.type is int:
-                if isinstance(v, bool) or not isinstance(v, int):
-                    if isinstance(v, float) and v.is_integer():
-                        object.__setattr__(self, f.name, int(v))
+                # numbers.Integral takes Python and NumPy integers (np.int64...), not bool.
+                if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Integral):
+                    if isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_):
+                        fv = float(v)
+                        if not math.isfinite(fv):
+                            raise ValueError(f"config field `{f.name}` must be finite, got {v!r}")
+                        if not fv.is_integer():
+                            raise ValueError(
+                                f"config field `{f.name}` must be an integer, got {v!r}"
+                            )
+                        v = int(fv)
                     else:
                         raise ValueError(f"config field `{f.name}` must be an integer, got {v!r}")
-                if getattr(self, f.name) < 1:
+                v = int(v)
+                if v < 1:
                     raise ValueError(f"config field `{f.name}` must be >= 1, got {v!r}")
+                if v > _MAX_INT:
+                    raise ValueError(f"config field `{f.name}` must be <= 2**63 - 1, got {v!r}")
+                object.__setattr__(self, f.name, v)
             elif f.type in ("float",) or f.type is float:
-                if isinstance(v, bool) or not isinstance(v, int | float):
+                if isinstance(v, bool | np.bool_) or not isinstance(v, numbers.Real):
                     raise ValueError(f"config field `{f.name}` must be a number, got {v!r}")
-                object.__setattr__(self, f.name, float(v))
+                fv = float(v)
+                if not math.isfinite(fv):
+                    raise ValueError(f"config field `{f.name}` must be finite, got {v!r}")
+                object.__setattr__(self, f.name, fv)
         if not (math.isfinite(self.push_rad) and self.push_rad > 0):
             raise ValueError(f"config field `push_rad` must be > 0, got {self.push_rad}")
         # The core checks every physical field and names the one at fault.

@@ -347,10 +347,35 @@ def _read_meta(path: Path) -> dict[str, Any] | None:
     return meta
 
 
+def _damaged_root(path: Path) -> str | None:
+    """Why the store at ``path`` looks like an nlwfs dataset whose root ``zarr.json`` is damaged
+    (truncated, not JSON, not an object), or None. It must hold the dataset's own folders
+    (``measurements``, ``coefficients``, ``sigma``, ``chunks_done``), so that a damaged store can
+    be replaced with ``overwrite`` while any other folder is still never deleted."""
+    root = path / "zarr.json"
+    if not root.is_file() or not all((path / n).is_dir() for n in (*_ARRAYS, _DONE)):
+        return None
+    try:
+        with root.open("rb") as f:
+            doc = json.load(f)
+    except ValueError as e:
+        return f"its zarr.json cannot be parsed ({e}; truncated or overwritten?)"
+    except OSError as e:
+        return f"its zarr.json cannot be read ({e})"
+    if not isinstance(doc, dict):
+        return "its zarr.json is not a JSON object"
+    return None
+
+
 def _meta_or_raise(path: Path) -> dict[str, Any]:
     if not path.exists():
         raise FileNotFoundError(f"no dataset at {str(path)!r}")
     meta = _read_meta(path)
+    if meta is None and (why := _damaged_root(path)) is not None:
+        raise ValueError(
+            f"dataset {str(path)!r} is damaged: {why}; regenerate it (nlwfs dataset generate ... "
+            "--overwrite)"
+        )
     if meta is None:
         raise ValueError(f"{str(path)!r} is not an nlwfs dataset (no {_ATTR!r} in zarr.json)")
     if meta.get("format_version") != FORMAT_VERSION:
@@ -764,10 +789,23 @@ def _prepare(
     highorder: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Create the store, or check that the existing one may be resumed; return its metadata."""
+    if resume and overwrite:
+        raise ValueError(
+            "resume and overwrite exclude each other: resume finishes the store made with the "
+            "same settings, overwrite replaces it (pass one)"
+        )
     if not path.exists() or (path.is_dir() and not any(path.iterdir())):
         return create(config, n_samples, path, seed, rms_range, chunk_size, highorder)
     meta = _read_meta(path)
+    if meta is None and overwrite and _damaged_root(path) is not None:
+        shutil.rmtree(path)  # an nlwfs store with a damaged root: replaced, as asked
+        return create(config, n_samples, path, seed, rms_range, chunk_size, highorder)
     if meta is None:
+        if (why := _damaged_root(path)) is not None:
+            raise ValueError(
+                f"dataset {str(path)!r} is damaged: {why}; nothing can be resumed from it, pass "
+                "overwrite=True (--overwrite) to replace it"
+            )
         raise FileExistsError(
             f"{str(path)!r} exists and is not an nlwfs dataset; refusing to write into or delete "
             "it (choose another path or remove it yourself)"
@@ -1306,8 +1344,9 @@ def add_cli(
         help="add turbulence beyond the DM's reach (r0 in m at 550 nm, log-uniform) to this "
         "fraction of the samples (default: none, as in the paper)",
     )
-    g.add_argument("--resume", action="store_true", help="finish an interrupted store")
-    g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    how = g.add_mutually_exclusive_group()
+    how.add_argument("--resume", action="store_true", help="finish an interrupted store")
+    how.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(func=lambda a: _cmd_generate(a, config_from_args))
 
