@@ -171,3 +171,74 @@ print("finished", flush=True)
     assert "PanicException" not in err, err[-2000:]
     assert p.returncode == 7 and "interrupted" in out, (p.returncode, out, err[-2000:])
     assert waited < 10.0, waited  # the runs asked for take minutes
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    cfg = nlwfs.Config.preset("quick", r0_m=0.3, wind_ms=5.0, iterations=120)
+    mvm = nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50)
+    rec = nlwfs.record_closed_loop(
+        cfg, mvm, runs=3, seed=4, every=20, skip=30, photons=None, progress=False
+    )
+    return cfg, mvm, rec
+
+
+def test_recording_does_not_perturb_the_loop_and_is_reproducible(recorded):
+    """Issue #21 (data recorded in the closed loop): the runs are closed_loop's, bit for bit;
+    the records are the asked steps of each run; the same call gives the same bytes; a run
+    recorded alone (first_run) equals its part of a larger recording."""
+    cfg, mvm, rec = recorded
+    res = nlwfs.closed_loop(cfg, mvm, runs=3, seed=4, photons=None, progress=False)
+    assert np.array_equal(res.strehl, rec.strehl)
+    m, na = cfg.output_pixels, nlwfs.Simulator(cfg).num_actuators
+    assert len(rec) == 3 * 5 and rec.measurements.shape == (15, 2, m, m)
+    assert rec.coefficients.shape == (15, na) and rec.coefficients.dtype == np.float32
+    assert rec.step.tolist() == [30, 50, 70, 90, 110] * 3
+    assert rec.run.tolist() == [0] * 5 + [1] * 5 + [2] * 5
+    np.testing.assert_allclose(
+        rec.residual_rms, res.residual_rms[rec.run, rec.step], rtol=0, atol=0
+    )
+    again = nlwfs.record_closed_loop(
+        cfg, mvm, runs=3, seed=4, every=20, skip=30, photons=None, progress=False
+    )
+    assert again.measurements.tobytes() == rec.measurements.tobytes()
+    assert again.coefficients.tobytes() == rec.coefficients.tobytes()
+    one = nlwfs.record_closed_loop(
+        cfg, mvm, runs=1, first_run=2, seed=4, every=20, skip=30, photons=None, progress=False
+    )
+    assert one.measurements.tobytes() == rec.measurements[rec.run == 2].tobytes()
+    assert one.run.tolist() == [2] * 5
+
+
+def test_recorded_targets_are_what_the_sensor_sees(recorded):
+    """The target of a frame is the DM fit of its residual: in this linear regime (0.46 rad
+    RMS residual, noiseless) the MVM's estimate from the recorded frame follows it (correlation
+    0.80 measured), and not the targets of other frames. (The frame of the target's DM shape
+    alone is a different frame: correlation 0.14, since the residual is mostly fitting error,
+    which the sensor sees and the DM cannot fit; that is why loop data matters.)"""
+    cfg, mvm, rec = recorded
+    est = mvm.reconstruct_batch(rec.measurements)
+    assert np.corrcoef(est.ravel(), rec.coefficients.ravel())[0, 1] > 0.6
+    other = np.roll(rec.coefficients, 5, axis=0)  # the same steps of the next run
+    assert abs(np.corrcoef(est.ravel(), other.ravel())[0, 1]) < 0.3
+    # The targets carry no piston-sized uniform command (the fit leaves piston out).
+    assert abs(rec.coefficients.mean()) < 0.2 * rec.coefficients.std()
+
+
+def test_recording_refuses_bad_arguments(recorded):
+    cfg, mvm, _ = recorded
+    for kw, msg in (
+        (dict(every=0), "every"),
+        (dict(skip=-1), "skip"),
+        (dict(runs=0), "runs"),
+        (dict(regularisation=0.0), "regularisation"),
+        (dict(regularisation=float("nan")), "regularisation"),
+        (dict(photons=-1.0), "photons"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            nlwfs.record_closed_loop(cfg, mvm, progress=False, **kw)
+    with pytest.raises(ValueError, match="native reconstructor"):
+        nlwfs.record_closed_loop(cfg, lambda s: np.zeros(216, np.float32), progress=False)
+    # Past the run's end: nothing recorded, the traces are still there.
+    rec = nlwfs.record_closed_loop(cfg, mvm, runs=1, skip=10**6, progress=False)
+    assert len(rec) == 0 and rec.strehl.shape == (1, cfg.iterations)

@@ -5,7 +5,7 @@ reconstructors) with a numpy-in, numpy-out Python front. Reproduces Landman & Ha
 """
 
 from . import _native
-from .closed_loop import LoopResult, closed_loop
+from .closed_loop import LoopRecording, LoopResult, closed_loop, record_closed_loop
 from .config import PRESETS, Config
 from .cpu import cpu_features
 from .mvm import Mvm
@@ -16,6 +16,7 @@ __version__ = _native.__version__
 
 __all__ = [
     "Config",
+    "LoopRecording",
     "LoopResult",
     "Mvm",
     "PRESETS",
@@ -24,4 +25,5 @@ __all__ = [
     "__version__",
     "closed_loop",
     "cpu_features",
+    "record_closed_loop",
 ]

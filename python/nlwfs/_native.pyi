@@ -13,6 +13,7 @@ __all__ = [
     "num_threads",
     "cpu_features",
     "cnn_metadata",
+    "closed_loop_record",
     "closed_loop_runs",
     "__version__",
 ]
@@ -31,6 +32,25 @@ def closed_loop_runs(
     runs: int,
     photons: float | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.uint64]]: ...
+def closed_loop_record(
+    config_json: str,
+    kind: str,
+    obj: object | None,
+    seed: int,
+    first_run: int,
+    runs: int,
+    skip: int,
+    every: int,
+    photons: float | None = None,
+    regularisation: float = 1e-2,
+) -> tuple[
+    NDArray[np.float32],
+    NDArray[np.float32],
+    NDArray[np.uint64],
+    NDArray[np.uint64],
+    NDArray[np.float32],
+    NDArray[np.float32],
+]: ...
 
 @final
 class Simulator:

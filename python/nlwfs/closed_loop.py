@@ -21,7 +21,7 @@ from ._args import integer
 from ._memory import require
 from .config import Config
 
-__all__ = ["LoopResult", "closed_loop"]
+__all__ = ["LoopRecording", "LoopResult", "closed_loop", "record_closed_loop"]
 
 
 @dataclass
@@ -174,4 +174,156 @@ def closed_loop(
         strehl=np.concatenate(strehl),
         residual_rms=np.concatenate(rms),
         clipped=np.concatenate(clipped).astype(np.int64),
+    )
+
+
+@dataclass
+class LoopRecording:
+    """Training data recorded in closed loop (:func:`record_closed_loop`): for every recorded
+    step, the sensor frame the reconstructor saw and the best DM command for it."""
+
+    config: Config
+    reconstructor: str
+    seed: int
+    photons: float | None
+    #: Recorded steps of each run: ``skip, skip + every, ...``.
+    skip: int
+    every: int
+    #: Tikhonov weight of the target fit, relative to the mean diagonal of ``F^T W F``.
+    regularisation: float
+    #: The sensor frame of each recorded step (normalised differences, photon noise included),
+    #: ``(N, 2, m, m)`` float32: the layout of :meth:`nlwfs.Simulator.measure`.
+    measurements: NDArray[np.float32]
+    #: The target of each step, ``(N, n_act)`` float32 (rad per influence function): the
+    #: least-squares DM fit of that step's residual phase over the pupil.
+    coefficients: NDArray[np.float32]
+    #: Run number and step of each record, ``(N,)``.
+    run: NDArray[np.int64]
+    step: NDArray[np.int64]
+    #: Piston-removed RMS of each recorded step's residual phase (rad), ``(N,)``.
+    residual_rms: NDArray[np.float32]
+    #: Strehl ratio of every step of every run, ``(runs, iterations)``: the same as
+    #: :func:`closed_loop` gives for these runs (recording does not perturb the loop).
+    strehl: NDArray[np.float32]
+
+    def __len__(self) -> int:
+        return int(self.run.shape[0])
+
+    def __repr__(self) -> str:
+        return (
+            f"LoopRecording({self.reconstructor}, {len(self)} frames from {self.strehl.shape[0]} "
+            f"runs: steps {self.skip}, {self.skip + self.every}, ... of {self.strehl.shape[1]})"
+        )
+
+
+def record_closed_loop(
+    config: Config,
+    reconstructor: Any,
+    runs: int = 4,
+    seed: int = 0,
+    every: int = 10,
+    skip: int = 0,
+    first_run: int = 0,
+    photons: float | None | str = "config",
+    regularisation: float = 1e-2,
+    progress: bool = True,
+) -> LoopRecording:
+    """Run the closed loop and record training data from it (issue #21: data that contains what
+    the loop shows, which DM shapes alone do not: fitting error, aliasing, the residual's own
+    statistics). Runs ``first_run .. first_run + runs`` are those of :func:`closed_loop` with
+    the same ``seed`` (bit for bit); of each, steps ``skip, skip + every, ...`` are kept with,
+    as the target, the least-squares DM fit of the step's true residual phase (the command the
+    reconstructor should have given). ``regularisation``: the fit's Tikhonov weight relative to
+    the mean diagonal of ``F^T W F``. The default 1e-2 damps the DM modes that barely change
+    the pupil phase, in which the plain fit returns whatever the loop integrated there (the
+    sensor cannot see them either): at the quick size, MVM loop at r0 = 30 cm, the targets' RMS
+    is 7.5 rad per actuator at 1e-9, 1.4 at 1e-3, 0.34 at 1e-2, against a residual of 0.46 rad
+    RMS; the fit of a 0.54 rad RMS DM shape leaves 0.014 rad at 1e-2 (0.003 at 1e-9). The
+    target fits the residual less its pupil mean: the sensor is blind to piston. Retraining a reconstructor on the frames of
+    its own loop, and repeating, is how SPECULA trains its CNN reconstructor.
+
+    ``reconstructor``: an :class:`nlwfs.Mvm`, an :class:`nlwfs.Reconstructor` or ``"oracle"``
+    (native ones only: a Python callable would be called with the GIL per step).
+    ``nlwfs.dataset.write_recording`` stores the result as a dataset that ``nlwfs train`` reads.
+    """
+    if not isinstance(config, Config):
+        raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
+    runs = integer("runs", runs, 1, 1_000_000)
+    seed = integer("seed", seed)
+    every = integer("every", every, 1, 10**9)
+    skip = integer("skip", skip, 0, 10**12)
+    first_run = integer("first_run", first_run, 0, 2**63 - 1)
+    if isinstance(regularisation, bool) or not isinstance(regularisation, int | float | np.floating):
+        raise ValueError(f"`regularisation` must be a number, got {regularisation!r}")
+    regularisation = float(regularisation)
+    if not 1e-12 <= regularisation <= 1.0:
+        raise ValueError(f"`regularisation` must be in [1e-12, 1], got {regularisation!r}")
+    ph = config.photons if photons == "config" else photons
+    if ph is not None:
+        ph = float(ph)
+        if not np.isfinite(ph) or ph <= 0 or ph > 1e18:
+            raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
+    kind, obj = _native_reconstructor(reconstructor, config)
+    if kind == "python":
+        raise ValueError(
+            "record_closed_loop needs a native reconstructor (nlwfs.Mvm, nlwfs.Reconstructor or "
+            "'oracle'), not a Python callable"
+        )
+    name = getattr(reconstructor, "name", None) or (
+        reconstructor if isinstance(reconstructor, str) else kind
+    )
+    m, iters = config.output_pixels, config.iterations
+    per_run = max(0, -(-(iters - skip) // every)) if skip < iters else 0
+    from .simulator import Simulator
+
+    n_act = Simulator(config).num_actuators
+    # Per batch: the core's records, their NumPy copies; overall: the concatenation.
+    require(
+        runs * per_run * (2 * m * m + n_act) * 4 * 3 + runs * iters * 4 * 3,
+        f"record_closed_loop of {runs} runs x {per_run} frames",
+    )
+    batch = max(1, _native.num_threads())
+    parts: list[tuple[Any, ...]] = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=runs, desc=f"recording ({name})", unit="run", leave=False)
+    try:
+        for r0 in range(0, runs, batch):
+            k = min(batch, runs - r0)
+            parts.append(
+                _native.closed_loop_record(
+                    config.core_json(),
+                    kind,
+                    obj,
+                    int(seed),
+                    first_run + r0,
+                    k,
+                    skip,
+                    every,
+                    ph,
+                    regularisation,
+                )
+            )
+            if bar is not None:
+                bar.update(k)
+    finally:
+        if bar is not None:
+            bar.close()
+    cat = [np.concatenate([p[i] for p in parts]) for i in range(6)]
+    return LoopRecording(
+        config=config,
+        reconstructor=str(name),
+        seed=int(seed),
+        photons=ph,
+        skip=skip,
+        every=every,
+        regularisation=regularisation,
+        measurements=cat[0].reshape(-1, 2, m, m),
+        coefficients=cat[1],
+        run=cat[2].astype(np.int64),
+        step=cat[3].astype(np.int64),
+        residual_rms=cat[4],
+        strehl=cat[5],
     )

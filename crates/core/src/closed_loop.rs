@@ -48,11 +48,32 @@ pub struct OracleReconstructor {
     /// `(F^T W F + eps I)^-1`, row-major `n_act x n_act`.
     gram_inv: Vec<f32>,
     proj: Vec<f32>,
+    /// `F^T W 1` (`n_act`) and the pupil's weight sum, for [`fit_without_piston`](Self::fit_without_piston).
+    ones_proj: Vec<f32>,
+    weight_sum: f64,
 }
 
 impl OracleReconstructor {
-    /// Precompute the fitting matrix of `sim`'s DM over its pupil.
+    /// Precompute the fitting matrix of `sim`'s DM over its pupil (regularised by `1e-9` of
+    /// its mean diagonal: the plain least-squares fit).
     pub fn new(sim: &Simulator) -> Result<Self> {
+        Self::regularised(sim, 1e-9)
+    }
+
+    /// As [`new`](Self::new) with the Tikhonov weight `rel` x the mean diagonal of `F^T W F`:
+    /// `c_hat = (F^T W F + rel tr/n I)^-1 F^T W phi`. A Gaussian-influence DM has modes that
+    /// barely change the pupil phase (eigenvalues down to ~1e-5 of the mean at the quick size:
+    /// waffle, the edge), in which the plain fit follows whatever the loop integrated there;
+    /// `rel` damps a mode of relative eigenvalue `ev` by `ev / (ev + rel)`. The Python recorder
+    /// uses `rel = 1e-2` for the targets of [`LoopRunner::record`]. `rel` must be in
+    /// `[1e-12, 1]`.
+    pub fn regularised(sim: &Simulator, rel: f64) -> Result<Self> {
+        if !(1e-12..=1.0).contains(&rel) {
+            return Err(Error::value(
+                "regularisation",
+                format!("must be in [1e-12, 1], got {rel}"),
+            ));
+        }
         let dm = sim.dm().clone();
         let n = sim.pupil_pixels();
         let na = dm.num_actuators();
@@ -73,29 +94,61 @@ impl OracleReconstructor {
             .collect::<Result<_>>()?;
         let trace: f64 = (0..na).map(|i| cols[i][i] as f64).sum::<f64>() / na as f64;
         let g = Mat::<f64>::from_fn(na, na, |i, j| {
-            0.5 * (cols[j][i] as f64 + cols[i][j] as f64) + if i == j { 1e-9 * trace } else { 0.0 }
+            0.5 * (cols[j][i] as f64 + cols[i][j] as f64) + if i == j { rel * trace } else { 0.0 }
         });
         let llt = g
             .llt(Side::Lower)
             .map_err(|e| Error::value("dm", format!("DM fitting matrix not positive: {e:?}")))?;
         let inv = llt.inverse();
         let gram_inv = (0..na * na).map(|k| inv[(k / na, k % na)] as f32).collect();
+        // F^T W 1, for the piston-free fit.
+        let mut ones_proj = vec![0f32; na];
+        dm.adjoint_into(&vec![1f32; n * n], &weight, &mut ones_proj)?;
+        let weight_sum = weight.iter().map(|&w| w as f64).sum::<f64>().max(1.0);
         Ok(OracleReconstructor {
             dm,
             weight,
             gram_inv,
             proj: vec![0f32; na],
+            ones_proj,
+            weight_sum,
         })
     }
 
-    /// Least-squares DM fit of `phase` (rad, `n x n`) into `out`.
-    pub fn fit(&mut self, phase: &[f32], out: &mut [f32]) -> Result<()> {
+    /// As [`fit`](Self::fit) of `phase` minus its mean over the pupil. The sensor is blind to
+    /// piston and a loop never corrects it, so a residual carries the atmosphere's drifting
+    /// piston (radians at the quick size), which the plain fit turns into a uniform command of
+    /// that size; the training targets of [`LoopRunner::record`] leave it out.
+    pub fn fit_without_piston(&mut self, phase: &[f32], out: &mut [f32]) -> Result<()> {
+        if phase.len() != self.weight.len() {
+            return Err(Error::shape("phase", self.weight.len(), phase.len()));
+        }
+        let mean = phase
+            .iter()
+            .zip(&self.weight)
+            .map(|(&p, &w)| p as f64 * w as f64)
+            .sum::<f64>()
+            / self.weight_sum;
         self.dm.adjoint_into(phase, &self.weight, &mut self.proj)?;
+        for (p, &o) in self.proj.iter_mut().zip(&self.ones_proj) {
+            *p = (*p as f64 - mean * o as f64) as f32;
+        }
+        self.solve(out);
+        Ok(())
+    }
+
+    fn solve(&self, out: &mut [f32]) {
         let na = self.proj.len();
         for (i, o) in out.iter_mut().enumerate().take(na) {
             let row = &self.gram_inv[i * na..(i + 1) * na];
             *o = row.iter().zip(&self.proj).map(|(a, b)| a * b).sum();
         }
+    }
+
+    /// Least-squares DM fit of `phase` (rad, `n x n`) into `out`.
+    pub fn fit(&mut self, phase: &[f32], out: &mut [f32]) -> Result<()> {
+        self.dm.adjoint_into(phase, &self.weight, &mut self.proj)?;
+        self.solve(out);
         Ok(())
     }
 }
@@ -205,6 +258,20 @@ impl<'a> LoopRunner<'a> {
         seed: u64,
         run: u64,
     ) -> Result<LoopTrace> {
+        self.run_observed(atm, recon, seed, run, &mut |_, _| Ok(()))
+    }
+
+    /// As [`run_with`](Self::run_with), calling `observe(k, input)` at every step `k` with what
+    /// the reconstructor is about to see (an error from it stops the run). Observing changes
+    /// nothing in the run: the trace has the same bits as without it.
+    pub fn run_observed(
+        &self,
+        atm: &mut Atmosphere,
+        recon: &mut dyn Reconstructor,
+        seed: u64,
+        run: u64,
+        observe: &mut dyn FnMut(usize, &LoopInput<'_>) -> Result<()>,
+    ) -> Result<LoopTrace> {
         let sim = self.sim;
         let n = sim.pupil_pixels();
         let na = sim.num_actuators();
@@ -247,6 +314,7 @@ impl<'a> LoopRunner<'a> {
                 vector: &vector,
                 residual_phase: residual,
             };
+            observe(k, &input)?;
             recon.reconstruct(&input, &mut c_hat)?;
             if let Some(bad) = c_hat.iter().position(|v| !v.is_finite()) {
                 return Err(Error::value(
@@ -291,6 +359,96 @@ impl<'a> LoopRunner<'a> {
             })
             .collect()
     }
+
+    /// Run number `run` (as [`run`](Self::run): the same atmosphere, noise and trace) and record
+    /// the steps `skip, skip + every, ...` for training: each step's sensor map (what `recon`
+    /// saw) and, as its target, the least-squares DM fit of that step's piston-free residual
+    /// phase by `oracle` ([`OracleReconstructor::fit_without_piston`]: the best DM command for
+    /// that frame; Landman & Haffert's targets are DM coefficients too; build `oracle` with
+    /// [`OracleReconstructor::regularised`]). `every >= 1`; `skip` may exceed the run (nothing recorded).
+    pub fn record(
+        &self,
+        recon: &mut dyn Reconstructor,
+        oracle: &OracleReconstructor,
+        seed: u64,
+        run: u64,
+        skip: usize,
+        every: usize,
+    ) -> Result<LoopRecording> {
+        if every == 0 {
+            return Err(Error::value("every", "must be >= 1"));
+        }
+        let na = self.sim.num_actuators();
+        let want = self.cfg.iterations.saturating_sub(skip).div_ceil(every);
+        let mut out = LoopRecording {
+            steps: Vec::with_capacity(want),
+            maps: Vec::with_capacity(want * self.sim.map_len()),
+            targets: Vec::with_capacity(want * na),
+            residual_rms: Vec::with_capacity(want),
+            trace: LoopTrace::default(),
+        };
+        let mut fit = oracle.clone();
+        let mut atm = Atmosphere::new(&self.cfg, run_seed(seed, run, 1))?;
+        let mut observe = |k: usize, input: &LoopInput<'_>| -> Result<()> {
+            if k < skip || (k - skip) % every != 0 {
+                return Ok(());
+            }
+            out.steps.push(k);
+            out.maps.extend_from_slice(input.map);
+            let t = out.targets.len();
+            out.targets.resize(t + na, 0.0);
+            fit.fit_without_piston(input.residual_phase, &mut out.targets[t..])?;
+            out.residual_rms
+                .push(self.metrics.rms(input.residual_phase) as f32);
+            Ok(())
+        };
+        let trace = self.run_observed(&mut atm, recon, seed, run, &mut observe)?;
+        out.trace = trace;
+        Ok(out)
+    }
+
+    /// [`record`](Self::record) for runs `first_run .. first_run + runs` in parallel (one
+    /// reconstructor per task from `make`); results in run order, independent of the thread
+    /// count.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_many<F>(
+        &self,
+        make: F,
+        oracle: &OracleReconstructor,
+        seed: u64,
+        first_run: u64,
+        runs: usize,
+        skip: usize,
+        every: usize,
+    ) -> Result<Vec<LoopRecording>>
+    where
+        F: Fn() -> Result<Box<dyn Reconstructor>> + Sync,
+    {
+        (0..runs as u64)
+            .into_par_iter()
+            .map(|r| {
+                let mut rec = make()?;
+                self.record(rec.as_mut(), oracle, seed, first_run + r, skip, every)
+            })
+            .collect()
+    }
+}
+
+/// Training data recorded in one closed-loop run ([`LoopRunner::record`]).
+#[derive(Debug, Clone, Default)]
+pub struct LoopRecording {
+    /// The recorded steps, ascending.
+    pub steps: Vec<usize>,
+    /// The sensor map of each recorded step, `steps.len() x map_len` (the simulator's map
+    /// layout, `(2, m, m)` per step: what the reconstructor saw, photon noise included).
+    pub maps: Vec<f32>,
+    /// The target of each recorded step, `steps.len() x n_act` (rad per influence function):
+    /// the least-squares DM fit of the step's residual phase less its pupil mean (piston).
+    pub targets: Vec<f32>,
+    /// The piston-removed RMS of each recorded step's residual phase over the pupil (rad).
+    pub residual_rms: Vec<f32>,
+    /// The whole run's trace, the same as [`LoopRunner::run`] gives.
+    pub trace: LoopTrace,
 }
 
 #[cfg(test)]
@@ -497,5 +655,100 @@ mod tests {
             .run(&mut Zero, 3, 1)
             .unwrap();
         assert_eq!(a.strehl, b.strehl);
+    }
+
+    #[test]
+    fn recording_leaves_the_run_unchanged_and_its_targets_are_least_squares_fits() {
+        let cfg = SimConfig {
+            iterations: 40,
+            ..small()
+        };
+        let sim = Simulator::new(&cfg).unwrap();
+        let runner = LoopRunner::new(&sim, &cfg, Some(1e5)).unwrap();
+        let oracle = OracleReconstructor::new(&sim).unwrap();
+        use crate::mvm::{simulator_interaction_matrix, FastMvmOptions, Mvm};
+        let mvm = Mvm::with_alpha(simulator_interaction_matrix(&sim, 0.3).unwrap(), 0.1).unwrap();
+        let make = || -> Result<Box<dyn Reconstructor>> {
+            Ok(Box::new(mvm.fast(FastMvmOptions::default())?))
+        };
+        let plain = runner.run(make().unwrap().as_mut(), 5, 2).unwrap();
+        let rec = runner
+            .record(make().unwrap().as_mut(), &oracle, 5, 2, 3, 7)
+            .unwrap();
+        // Observing does not perturb the run.
+        assert_eq!(plain.strehl, rec.trace.strehl);
+        assert_eq!(plain.residual_rms, rec.trace.residual_rms);
+        assert_eq!(rec.steps, vec![3, 10, 17, 24, 31, 38]);
+        let (na, n) = (sim.num_actuators(), sim.pupil_pixels());
+        assert_eq!(rec.maps.len(), rec.steps.len() * sim.map_len());
+        assert_eq!(rec.targets.len(), rec.steps.len() * na);
+        for (j, &k) in rec.steps.iter().enumerate() {
+            assert_eq!(rec.residual_rms[j], plain.residual_rms[k]);
+        }
+        // The targets are the least-squares DM fits of the residuals: replay the run with an
+        // observer that keeps the residual phases, then check the normal equations
+        // F^T W (phi - F t) = 0 (relative to F^T W phi: 1 for t = 0, ~0.1 for 0.9 t; the fit's
+        // fp32 Gram inverse leaves ~2e-3) and that the fit removes variance.
+        let mut phases = Vec::new();
+        let mut atm = Atmosphere::new(&cfg, run_seed(5, 2, 1)).unwrap();
+        runner
+            .run_observed(&mut atm, make().unwrap().as_mut(), 5, 2, &mut |k, inp| {
+                if rec.steps.contains(&k) {
+                    phases.push(inp.residual_phase.to_vec());
+                }
+                Ok(())
+            })
+            .unwrap();
+        let w: Vec<f32> = sim.pupil_mask().iter().map(|&b| b as u8 as f32).collect();
+        let metrics = PupilMetrics::new(&w);
+        let wsum: f32 = w.iter().sum();
+        for (j, phi) in phases.iter().enumerate() {
+            // The target fits the residual less its pupil mean (the sensor cannot see piston).
+            let mean = phi.iter().zip(&w).map(|(p, w)| p * w).sum::<f32>() / wsum;
+            let phi: Vec<f32> = phi.iter().map(|p| p - mean).collect();
+            let phi = &phi;
+            let t = &rec.targets[j * na..(j + 1) * na];
+            let mut fit = vec![0f32; n * n];
+            sim.dm().phase_into(t, &mut fit).unwrap();
+            let resid: Vec<f32> = phi.iter().zip(&fit).map(|(p, f)| p - f).collect();
+            let (mut g_res, mut g_phi) = (vec![0f32; na], vec![0f32; na]);
+            sim.dm().adjoint_into(&resid, &w, &mut g_res).unwrap();
+            sim.dm().adjoint_into(phi, &w, &mut g_phi).unwrap();
+            let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+            assert!(
+                norm(&g_res) < 1e-2 * norm(&g_phi),
+                "{} vs {}",
+                norm(&g_res),
+                norm(&g_phi)
+            );
+            assert!(metrics.rms(&resid) < metrics.rms(phi));
+        }
+        // The same bytes from one thread or two.
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let r1 = one
+            .install(|| runner.record_many(make, &oracle, 9, 0, 3, 0, 5))
+            .unwrap();
+        let r2 = two
+            .install(|| runner.record_many(make, &oracle, 9, 0, 3, 0, 5))
+            .unwrap();
+        for (x, y) in r1.iter().zip(&r2) {
+            assert_eq!(x.maps, y.maps);
+            assert_eq!(x.targets, y.targets);
+        }
+        assert_ne!(r1[0].maps, r1[1].maps);
+        assert!(runner
+            .record(make().unwrap().as_mut(), &oracle, 5, 2, 0, 0)
+            .is_err());
+        let none = runner
+            .record(make().unwrap().as_mut(), &oracle, 5, 2, 1000, 1)
+            .unwrap();
+        assert!(none.steps.is_empty() && none.trace.strehl.len() == 40);
     }
 }

@@ -880,6 +880,99 @@ fn interruptible<T: Send>(
     }
 }
 
+/// A loop reconstructor that runs without Python: what `closed_loop` and `closed_loop_record`
+/// build one of per run (the MVM is borrowed from its frozen, `Sync` Python object).
+enum NativeLoop<'a> {
+    /// The least-squares DM fit of the true residual.
+    Oracle,
+    /// An `nlwfs.Mvm` at the precision it was loaded with.
+    Mvm(&'a Mvm),
+    /// An `nlwfs.Reconstructor` (CNN, CNN+MVM or MVM), one thread per run.
+    Realtime(ReconstructorSpec),
+}
+
+impl<'a> NativeLoop<'a> {
+    fn from_py(kind: &str, obj: Option<&'a Bound<'_, PyAny>>) -> PyResult<Self> {
+        match kind {
+            "oracle" => Ok(NativeLoop::Oracle),
+            "mvm" => {
+                let obj = obj.ok_or_else(|| PyValueError::new_err("missing MVM"))?;
+                let m = obj.cast::<Mvm>()?.get();
+                if m.mvm.n_act() == 0 {
+                    return Err(PyValueError::new_err("empty MVM"));
+                }
+                Ok(NativeLoop::Mvm(m))
+            }
+            "reconstructor" => {
+                let obj = obj.ok_or_else(|| PyValueError::new_err("missing reconstructor"))?;
+                let r = obj.cast::<PyRealtime>()?.get();
+                Ok(NativeLoop::Realtime(r.spec.with_threads(1).map_err(to_py)?))
+            }
+            other => Err(PyValueError::new_err(format!(
+                "unknown native reconstructor kind {other:?}"
+            ))),
+        }
+    }
+
+    /// Refuse a reconstructor made for another system than `sim`'s.
+    fn check(&self, sim: &nlwfs_core::Simulator) -> nlwfs_core::Result<()> {
+        match self {
+            NativeLoop::Oracle => Ok(()),
+            NativeLoop::Mvm(m) => {
+                if sim.num_measurements() != m.mvm.n_meas() || sim.num_actuators() != m.mvm.n_act()
+                {
+                    return Err(Error::shape(
+                        "mvm",
+                        format!("{} x {}", sim.num_actuators(), sim.num_measurements()),
+                        format!("{} x {}", m.mvm.n_act(), m.mvm.n_meas()),
+                    ));
+                }
+                Ok(())
+            }
+            NativeLoop::Realtime(spec) => {
+                if sim.output_pixels() != spec.n()
+                    || sim.num_actuators() != spec.num_modes()
+                    || sim.num_measurements() != spec.num_measurements()
+                {
+                    return Err(Error::shape(
+                        "reconstructor (modes, image size)",
+                        format!("{} modes, {} px", sim.num_actuators(), sim.output_pixels()),
+                        format!("{} modes, {} px", spec.num_modes(), spec.n()),
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// The oracle's fitting matrix when this is the oracle (built once, cloned per run).
+    fn oracle(
+        &self,
+        sim: &nlwfs_core::Simulator,
+    ) -> nlwfs_core::Result<Option<OracleReconstructor>> {
+        match self {
+            NativeLoop::Oracle => OracleReconstructor::new(sim).map(Some),
+            _ => Ok(None),
+        }
+    }
+
+    /// One reconstructor for one run.
+    fn make(
+        &self,
+        oracle: Option<&OracleReconstructor>,
+    ) -> nlwfs_core::Result<Box<dyn Reconstructor>> {
+        match self {
+            NativeLoop::Oracle => Ok(Box::new(
+                oracle
+                    .ok_or_else(|| Error::value("oracle", "not built"))?
+                    .clone(),
+            )),
+            NativeLoop::Mvm(m) => Ok(Box::new(MvmLoop(m.fast.for_loop(&m.mvm)?))),
+            NativeLoop::Realtime(spec) => Ok(Box::new(spec.build()?)),
+        }
+    }
+}
+
 type LoopArrays<'py> = (
     Bound<'py, PyArray2<f32>>,
     Bound<'py, PyArray2<f32>>,
@@ -904,70 +997,16 @@ fn closed_loop_runs<'py>(
     let iters = cfg.iterations;
     let no = cfg.output_pixels;
     let traces = match kind {
-        "oracle" => interruptible(py, |cancel| -> nlwfs_core::Result<Vec<LoopTrace>> {
-            let sim = nlwfs_core::Simulator::new(&cfg)?;
-            let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
-            let oracle = OracleReconstructor::new(&sim)?;
-            runner.run_many(
-                || -> nlwfs_core::Result<Box<dyn Reconstructor>> { Ok(Box::new(oracle.clone())) },
-                seed,
-                first_run,
-                runs,
-            )
-        }),
-        "mvm" => {
-            let obj = obj.ok_or_else(|| PyValueError::new_err("missing MVM"))?;
-            let m = obj.bind(py).cast::<Mvm>()?.clone();
-            let m = m.get();
-            if m.mvm.n_act() == 0 {
-                return Err(PyValueError::new_err("empty MVM"));
-            }
+        "oracle" | "mvm" | "reconstructor" => {
+            let bound = obj.as_ref().map(|o| o.bind(py).clone());
+            let native = NativeLoop::from_py(kind, bound.as_ref())?;
+            let native = &native;
             interruptible(py, |cancel| -> nlwfs_core::Result<Vec<LoopTrace>> {
                 let sim = nlwfs_core::Simulator::new(&cfg)?;
-                if sim.num_measurements() != m.mvm.n_meas() || sim.num_actuators() != m.mvm.n_act()
-                {
-                    return Err(Error::shape(
-                        "mvm",
-                        format!("{} x {}", sim.num_actuators(), sim.num_measurements()),
-                        format!("{} x {}", m.mvm.n_act(), m.mvm.n_meas()),
-                    ));
-                }
+                native.check(&sim)?;
                 let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
-                runner.run_many(
-                    || -> nlwfs_core::Result<Box<dyn Reconstructor>> {
-                        Ok(Box::new(MvmLoop(m.fast.for_loop(&m.mvm)?)))
-                    },
-                    seed,
-                    first_run,
-                    runs,
-                )
-            })
-        }
-        "reconstructor" => {
-            let obj = obj.ok_or_else(|| PyValueError::new_err("missing reconstructor"))?;
-            let r = obj.bind(py).cast::<PyRealtime>()?.clone();
-            let spec = r.get().spec.with_threads(1).map_err(to_py)?;
-            interruptible(py, |cancel| -> nlwfs_core::Result<Vec<LoopTrace>> {
-                let sim = nlwfs_core::Simulator::new(&cfg)?;
-                if sim.output_pixels() != spec.n()
-                    || sim.num_actuators() != spec.num_modes()
-                    || sim.num_measurements() != spec.num_measurements()
-                {
-                    return Err(Error::shape(
-                        "reconstructor (modes, image size)",
-                        format!("{} modes, {} px", sim.num_actuators(), sim.output_pixels()),
-                        format!("{} modes, {} px", spec.num_modes(), spec.n()),
-                    ));
-                }
-                let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
-                runner.run_many(
-                    || -> nlwfs_core::Result<Box<dyn Reconstructor>> {
-                        Ok(Box::new(spec.build()?))
-                    },
-                    seed,
-                    first_run,
-                    runs,
-                )
+                let oracle = native.oracle(&sim)?;
+                runner.run_many(|| native.make(oracle.as_ref()), seed, first_run, runs)
             })
         }
         "python" => {
@@ -1023,6 +1062,97 @@ fn closed_loop_runs<'py>(
             .expect("trace shape")
             .into_pyarray(py),
         numpy::ndarray::Array1::from_vec(clipped).into_pyarray(py),
+    ))
+}
+
+type RecordArrays<'py> = (
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray2<f32>>,
+    Bound<'py, PyArray1<u64>>,
+    Bound<'py, PyArray1<u64>>,
+    Bound<'py, PyArray1<f32>>,
+    Bound<'py, PyArray2<f32>>,
+);
+
+/// Records training data from runs `first_run .. first_run + runs` of the closed loop described
+/// by `config_json` (a native reconstructor: oracle, mvm or reconstructor), steps `skip, skip +
+/// every, ...` of each; returns (maps (N, map_len), targets (N, n_act): the least-squares DM fit
+/// of each step's residual phase (Tikhonov weight `regularisation` x the mean diagonal, see
+/// `OracleReconstructor::regularised`), run (N,), step (N,), residual_rms (N,), strehl (runs,
+/// iters)).
+#[pyfunction]
+#[pyo3(signature = (config_json, kind, obj, seed, first_run, runs, skip, every, photons=None, regularisation=1e-2))]
+#[allow(clippy::too_many_arguments)]
+fn closed_loop_record<'py>(
+    py: Python<'py>,
+    config_json: &str,
+    kind: &str,
+    obj: Option<Py<PyAny>>,
+    seed: u64,
+    first_run: u64,
+    runs: usize,
+    skip: usize,
+    every: usize,
+    photons: Option<f64>,
+    regularisation: f64,
+) -> PyResult<RecordArrays<'py>> {
+    let cfg = SimConfig::from_json(config_json).map_err(to_py)?;
+    if every == 0 {
+        return Err(PyValueError::new_err("`every` must be >= 1"));
+    }
+    let bound = obj.as_ref().map(|o| o.bind(py).clone());
+    let native = NativeLoop::from_py(kind, bound.as_ref())?;
+    let native = &native;
+    let (recs, map_len, na) = interruptible(py, |cancel| {
+        let sim = nlwfs_core::Simulator::new(&cfg)?;
+        native.check(&sim)?;
+        let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
+        let fit = OracleReconstructor::regularised(&sim, regularisation)?;
+        let oracle = native.oracle(&sim)?;
+        let recs = runner.record_many(
+            || native.make(oracle.as_ref()),
+            &fit,
+            seed,
+            first_run,
+            runs,
+            skip,
+            every,
+        )?;
+        Ok((recs, sim.map_len(), sim.num_actuators()))
+    })?;
+    py.check_signals()?;
+    let total: usize = recs.iter().map(|r| r.steps.len()).sum();
+    let iters = cfg.iterations;
+    let mut maps = Vec::with_capacity(total * map_len);
+    let mut targets = Vec::with_capacity(total * na);
+    let (mut run, mut step, mut rms) = (
+        Vec::with_capacity(total),
+        Vec::with_capacity(total),
+        Vec::with_capacity(total),
+    );
+    let mut strehl = Vec::with_capacity(runs * iters);
+    for (r, rec) in recs.iter().enumerate() {
+        maps.extend_from_slice(&rec.maps);
+        targets.extend_from_slice(&rec.targets);
+        run.extend(std::iter::repeat_n(first_run + r as u64, rec.steps.len()));
+        step.extend(rec.steps.iter().map(|&k| k as u64));
+        rms.extend_from_slice(&rec.residual_rms);
+        strehl.extend_from_slice(&rec.trace.strehl);
+    }
+    let shape_err = |_| pyo3::exceptions::PyRuntimeError::new_err("internal error: record shape");
+    Ok((
+        Array2::from_shape_vec((total, map_len), maps)
+            .map_err(shape_err)?
+            .into_pyarray(py),
+        Array2::from_shape_vec((total, na), targets)
+            .map_err(shape_err)?
+            .into_pyarray(py),
+        numpy::ndarray::Array1::from_vec(run).into_pyarray(py),
+        numpy::ndarray::Array1::from_vec(step).into_pyarray(py),
+        numpy::ndarray::Array1::from_vec(rms).into_pyarray(py),
+        Array2::from_shape_vec((runs, iters), strehl)
+            .map_err(shape_err)?
+            .into_pyarray(py),
     ))
 }
 
@@ -1089,6 +1219,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(cpu_features, m)?)?;
     m.add_function(wrap_pyfunction!(cnn_metadata, m)?)?;
     m.add_function(wrap_pyfunction!(closed_loop_runs, m)?)?;
+    m.add_function(wrap_pyfunction!(closed_loop_record, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
