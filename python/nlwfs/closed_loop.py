@@ -9,6 +9,7 @@ a pluggable reconstructor and a leaky integrator with one frame of delay.
 from __future__ import annotations
 
 import json
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -239,8 +240,9 @@ def record_closed_loop(
     sensor cannot see them either): at the quick size, MVM loop at r0 = 30 cm, the targets' RMS
     is 7.5 rad per actuator at 1e-9, 1.4 at 1e-3, 0.34 at 1e-2, against a residual of 0.46 rad
     RMS; the fit of a 0.54 rad RMS DM shape leaves 0.014 rad at 1e-2 (0.003 at 1e-9). The
-    target fits the residual less its pupil mean: the sensor is blind to piston. Retraining a reconstructor on the frames of
-    its own loop, and repeating, is how SPECULA trains its CNN reconstructor.
+    target fits the residual less its pupil mean: the sensor is blind to piston. Retraining a
+    reconstructor on the frames of its own loop, and repeating, is how SPECULA trains its CNN
+    reconstructor.
 
     ``reconstructor``: an :class:`nlwfs.Mvm`, an :class:`nlwfs.Reconstructor` or ``"oracle"``
     (native ones only: a Python callable would be called with the GIL per step).
@@ -253,7 +255,7 @@ def record_closed_loop(
     every = integer("every", every, 1, 10**9)
     skip = integer("skip", skip, 0, 10**12)
     first_run = integer("first_run", first_run, 0, 2**63 - 1)
-    if isinstance(regularisation, bool) or not isinstance(regularisation, int | float | np.floating):
+    if isinstance(regularisation, bool) or not isinstance(regularisation, numbers.Real):
         raise ValueError(f"`regularisation` must be a number, got {regularisation!r}")
     regularisation = float(regularisation)
     if not 1e-12 <= regularisation <= 1.0:
