@@ -112,6 +112,7 @@ __all__ = [
     "open",
     "random_coefficients",
     "split_indices",
+    "write_recording",
 ]
 
 FORMAT = "nlwfs.dataset"
@@ -481,6 +482,23 @@ def create(
     """Create an empty dataset store at ``path`` (which must not exist, or be an empty
     directory) and return its metadata. The store is built beside ``path`` and renamed into
     place, so ``path`` is either absent or a complete store. :func:`generate` calls this."""
+    return _create(config, n_samples, path, seed, rms_range, chunk_size, highorder)
+
+
+def _create(
+    config: Config,
+    n_samples: int,
+    path: str | os.PathLike[str],
+    seed: int = 0,
+    rms_range: Sequence[float] = DEFAULT_RMS_RANGE,
+    chunk_size: int | None = None,
+    highorder: dict[str, Any] | None = None,
+    source: dict[str, Any] | None = None,
+    split: tuple[NDArray[np.int64], NDArray[np.int64]] | None = None,
+) -> dict[str, Any]:
+    """:func:`create`, also for recorded samples (:func:`write_recording`): ``source``
+    describes where they came from (None: drawn here, see the module doc) and ``split`` gives
+    the (train, val) indices (None: the seeded per-sample split)."""
     import zarr
     from zarr.codecs import BloscCodec, Crc32cCodec
 
@@ -504,7 +522,7 @@ def create(
             f"(at most {_MAX_CHUNK_BYTES // map_bytes} samples for this config)"
         )
     n_act = _num_actuators(config)
-    train, val = split_indices(n_samples, seed)
+    train, val = split_indices(n_samples, seed) if split is None else split
     meta: dict[str, Any] = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -532,6 +550,9 @@ def create(
             "first_index=i" + (", extra_phase=highorder_phase(...))" if highorder else ")")
         ),
     }
+    if source is not None:
+        meta["source"] = source
+        meta["sampling"] = str(source.get("sampling", "recorded"))
     path = Path(path)
     if path.exists() and not (path.is_dir() and not any(path.iterdir())):
         raise FileExistsError(f"{str(path)!r} already exists")
@@ -736,6 +757,11 @@ def generate_chunk(path: str | os.PathLike[str], chunk_index: int, force: bool =
         # Redo it (forced, or a chunk file is missing): no marker while the files change.
         marker.unlink(missing_ok=True)
         _fsync_path(marker.parent)
+    if meta.get("source") is not None:
+        raise ValueError(
+            f"dataset {str(p)!r} holds recorded samples ({meta['source'].get('kind')!r}); chunk "
+            f"{k} cannot be regenerated: record it again (write_recording(..., overwrite=True))"
+        )
     cs, n = meta["chunk_size"], meta["n_samples"]
     start, stop = k * cs, min(n, (k + 1) * cs)
     sim = _simulator(meta["config"])
@@ -755,6 +781,15 @@ def generate_chunk(path: str | os.PathLike[str], chunk_index: int, force: bool =
     meas = sim.measure_batch(
         coeffs, photons=meta["photons"], seed=meta["seed"], first_index=start, extra_phase=extra
     )
+    _commit_chunk(p, k, token, start, sigma, coeffs, meas)
+    return stop - start
+
+
+def _commit_chunk(
+    p: Path, k: int, token: int, start: int, sigma: Any, coeffs: Any, meas: Any
+) -> None:
+    """Write chunk ``k``'s data, fsync it, then its completion marker (atomically)."""
+    marker = _marker(p, k)
     _write_chunk_data(p, start, sigma, coeffs, meas)
     for name in _ARRAYS:  # the chunk's shard files (or chunk file, for sigma) and their dirs
         _fsync_tree(p / name / "c" / str(k))
@@ -773,7 +808,6 @@ def generate_chunk(path: str | os.PathLike[str], chunk_index: int, force: bool =
         tmp.unlink(missing_ok=True)
     _fsync_path(marker.parent)
     _fsync_path(marker.parent.parent)
-    return stop - start
 
 
 # -- generation driver --------------------------------------------------------------------------
@@ -1229,6 +1263,122 @@ def open(path: str | os.PathLike[str], allow_incomplete: bool = False) -> Datase
     return Dataset(p, meta, missing)
 
 
+# -- recorded samples -----------------------------------------------------------------------------
+def write_recording(
+    recording: Any,
+    path: str | os.PathLike[str],
+    chunk_size: int | None = None,
+    val_fraction: float = VAL_FRACTION,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Dataset:
+    """Store a :class:`nlwfs.LoopRecording` (frames recorded in closed loop with their DM-fit
+    targets, :func:`nlwfs.record_closed_loop`) as a dataset that ``nlwfs train`` reads like a
+    generated one: ``measurements`` the frames, ``coefficients`` the targets, ``sigma`` each
+    target's RMS (rad). The split is by run: the last ``val_fraction`` of the runs (at least
+    one, given two or more) are the validation set, so that no validation frame has a
+    correlated neighbour from its own run in the training set; a single run is split per
+    sample (seeded, as a generated set). The metadata's ``source`` says how the frames were
+    recorded. Chunks are written and marked complete one by one, so an interrupted write leaves
+    an incomplete store that :func:`open` refuses; it cannot be resumed (nothing here can
+    recompute the frames): write it again with ``overwrite=True``.
+    """
+    from .closed_loop import LoopRecording
+
+    if not isinstance(recording, LoopRecording):
+        raise ValueError(
+            f"`recording` must be an nlwfs.LoopRecording, got {type(recording).__name__}"
+        )
+    n = len(recording)
+    if n < 2:
+        raise ValueError(f"the recording holds {n} frames; a dataset needs at least 2")
+    if not (isinstance(val_fraction, int | float) and 0.0 < float(val_fraction) < 1.0):
+        raise ValueError(f"`val_fraction` must be in (0, 1), got {val_fraction!r}")
+    cfg = recording.config
+    m, n_act = cfg.output_pixels, _num_actuators(cfg)
+    meas = np.ascontiguousarray(recording.measurements, dtype=np.float32)
+    coeffs = np.ascontiguousarray(recording.coefficients, dtype=np.float32)
+    if meas.shape != (n, 2, m, m) or coeffs.shape != (n, n_act):
+        raise ValueError(
+            f"recording arrays {meas.shape} / {coeffs.shape} do not match its config "
+            f"({(n, 2, m, m)} / {(n, n_act)})"
+        )
+    if not (np.isfinite(meas).all() and np.isfinite(coeffs).all()):
+        raise ValueError("the recording holds NaN or infinite values")
+    sigma = np.sqrt(np.mean(coeffs.astype(np.float64) ** 2, axis=1))
+    runs = np.unique(recording.run)
+    if runs.size >= 2:
+        n_val_runs = max(1, round(float(val_fraction) * runs.size))
+        is_val = np.isin(recording.run, runs[-n_val_runs:])
+        split = (np.flatnonzero(~is_val).astype(np.int64), np.flatnonzero(is_val).astype(np.int64))
+        how = f"by run: runs {runs[-n_val_runs:].min()}..{runs.max()} are validation"
+    else:
+        split = None
+        how = "by sample (one run), seeded"
+    src = {
+        "kind": "closed_loop",
+        "reconstructor": recording.reconstructor,
+        "loop_seed": recording.seed,
+        "runs": [int(runs.min()), int(runs.max()), int(runs.size)],
+        "skip": recording.skip,
+        "every": recording.every,
+        "iterations": cfg.iterations,
+        "r0_m": cfg.r0_m,
+        "wind_ms": cfg.wind_ms,
+        "photons": recording.photons,
+        "regularisation": recording.regularisation,
+        "split": how,
+        "sampling": (
+            f"closed loop ({recording.reconstructor}): runs {int(runs.min())}..{int(runs.max())} "
+            f"of nlwfs.closed_loop seed {recording.seed}, steps {recording.skip}, "
+            f"{recording.skip + recording.every}, ...; frames as the reconstructor saw them, "
+            "targets the regularised least-squares DM fit of the piston-free residual phase "
+            f"(regularisation {recording.regularisation:g}); split {how}"
+        ),
+    }
+    p = Path(path)
+    if p.exists() and not (p.is_dir() and not any(p.iterdir())):
+        if _read_meta(p) is None and _damaged_root(p) is None:
+            raise FileExistsError(
+                f"{str(p)!r} exists and is not an nlwfs dataset; refusing to write into or "
+                "delete it (choose another path or remove it yourself)"
+            )
+        if not overwrite:
+            raise FileExistsError(
+                f"dataset {str(p)!r} already exists; pass overwrite=True (--overwrite) to "
+                "replace it"
+            )
+        shutil.rmtree(p)
+    lo = float(max(sigma.min(), 1e-12))
+    meta = _create(
+        cfg,
+        n,
+        p,
+        recording.seed,
+        (lo, float(max(sigma.max(), lo))),
+        chunk_size,
+        None,
+        source=src,
+        split=split,
+    )
+    cs, token = meta["chunk_size"], meta["store_token"]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, desc=f"writing {p.name}", unit="frame", leave=False)
+    try:
+        for k in range(meta["num_chunks"]):
+            a, b = k * cs, min(n, (k + 1) * cs)
+            _commit_chunk(p, k, token, a, sigma[a:b], coeffs[a:b], meas[a:b])
+            if bar is not None:
+                bar.update(b - a)
+    finally:
+        if bar is not None:
+            bar.close()
+    return open(p)
+
+
 # -- command line -------------------------------------------------------------------------------
 def _cmd_generate(args: argparse.Namespace, config_from_args: Callable[..., Config]) -> int:
     cfg = config_from_args(args)
@@ -1255,6 +1405,50 @@ def _cmd_generate(args: argparse.Namespace, config_from_args: Callable[..., Conf
         f"{len(ds)} samples ({md['n_train']} train / {md['n_val']} val) in {args.out}; "
         f"config {cfg.name!r} hash {md['config_hash']}, seed {md['seed']}; "
         f"{made} generated in {dt:.1f} s ({made / max(dt, 1e-9):.0f} samples/s)"
+    )
+    return 0
+
+
+def _cmd_record(args: argparse.Namespace, config_from_args: Callable[..., Config]) -> int:
+    from .closed_loop import record_closed_loop
+    from .mvm import Mvm
+    from .reconstructor import Reconstructor
+
+    cfg = config_from_args(args)
+    mvm = Mvm.load(args.mvm) if args.mvm else None
+    rec_obj: Any
+    if args.oracle:
+        rec_obj = "oracle"
+    elif args.model:
+        rec_obj = Reconstructor.load(args.model, mvm=mvm)
+    elif mvm is not None:
+        rec_obj = mvm
+    else:
+        raise ValueError("pass the loop's reconstructor: --mvm, --model (with --mvm) or --oracle")
+    t0 = time.perf_counter()
+    rec = record_closed_loop(
+        cfg,
+        rec_obj,
+        runs=args.runs,
+        seed=args.seed,
+        every=args.every,
+        skip=args.skip,
+        regularisation=args.regularisation,
+        progress=not args.no_progress,
+    )
+    ds = write_recording(
+        rec,
+        args.out,
+        chunk_size=args.chunk_size,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    md = ds.metadata
+    tail = rec.strehl[:, -min(100, rec.strehl.shape[1]) :].mean() * 100
+    print(
+        f"{len(ds)} frames ({md['n_train']} train / {md['n_val']} val) from {args.runs} runs of "
+        f"{rec.reconstructor} in {args.out}; loop Strehl {tail:.1f} % (last 100 steps); "
+        f"{time.perf_counter() - t0:.1f} s"
     )
     return 0
 
@@ -1291,7 +1485,12 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"  measurements (N, 2, {m}, {m}) float32")
     print(f"  coefficients (N, {meta['num_actuators']}) float32; sigma (N,) float64")
     lo, hi = meta["rms_range"]
-    print(f"  sigma        log-uniform on [{lo:g}, {hi:g}] rad, seed {meta['seed']}")
+    src = meta.get("source")
+    if isinstance(src, dict):
+        print(f"  source       {src.get('sampling', src.get('kind'))}")
+        print(f"  sigma        the targets' RMS, [{lo:g}, {hi:g}] rad")
+    else:
+        print(f"  sigma        log-uniform on [{lo:g}, {hi:g}] rad, seed {meta['seed']}")
     done = meta["num_chunks"] - len(missing)
     print(f"  chunks       {done} of {meta['num_chunks']} complete ({meta['chunk_size']} samples)")
     print(f"  on disk      {_dir_bytes(p) / 2**20:.1f} MiB, created {meta['created_utc']}")
@@ -1311,7 +1510,7 @@ def add_cli(
     add_config_args: Callable[[argparse.ArgumentParser], None],
     config_from_args: Callable[[argparse.Namespace], Config],
 ) -> None:
-    """Register ``nlwfs dataset generate`` and ``nlwfs dataset info``."""
+    """Register ``nlwfs dataset generate``, ``record`` and ``info``."""
     d = subparsers.add_parser("dataset", help="generate or inspect CNN training sets")
     dsub = d.add_subparsers(dest="dataset_command", required=True)
 
@@ -1349,6 +1548,39 @@ def add_cli(
     how.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.set_defaults(func=lambda a: _cmd_generate(a, config_from_args))
+
+    r = dsub.add_parser(
+        "record",
+        help="record (frame, best DM command) pairs in closed loop into a zarr store",
+        description="Runs the closed loop (r0, wind, iterations, photons from the config: "
+        "--set r0_m=0.1 ...) with the given reconstructor and stores steps SKIP, SKIP+EVERY, "
+        "... of each run: the frame the reconstructor saw and, as the target, the regularised "
+        "least-squares DM fit of the piston-free residual phase. Split by run (the last 20 %% "
+        "validate). nlwfs train reads the store like a generated one.",
+    )
+    add_config_args(r)
+    who = r.add_mutually_exclusive_group()
+    who.add_argument("--model", help="a CNN or CNN+MVM export (a CNN+MVM also needs --mvm)")
+    who.add_argument("--oracle", action="store_true", help="the loop of the ideal DM fit")
+    r.add_argument(
+        "--mvm",
+        help="the MVM (safetensors): the loop's reconstructor, or the MVM of a CNN+MVM --model",
+    )
+    r.add_argument("--runs", type=int, default=20, help="closed-loop runs (default 20)")
+    r.add_argument("--seed", type=int, default=0, help="closed_loop seed")
+    r.add_argument("--every", type=int, default=10, help="keep every EVERY-th step")
+    r.add_argument("--skip", type=int, default=0, help="first step kept")
+    r.add_argument(
+        "--regularisation",
+        type=float,
+        default=1e-2,
+        help="Tikhonov weight of the target fit (default 1e-2)",
+    )
+    r.add_argument("--out", required=True, help="output store")
+    r.add_argument("--chunk-size", type=int, default=None, help="frames per chunk")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.set_defaults(func=lambda a: _cmd_record(a, config_from_args))
 
     i = dsub.add_parser("info", help="describe a dataset store")
     i.add_argument("path")

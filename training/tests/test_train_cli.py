@@ -78,3 +78,32 @@ def test_add_cli_hooks_into_a_parent_parser(tmp_path, fake_store, mvm_npz):
     )
     assert args.func(args) == 0
     assert (tmp_path / "cnn_mvm.safetensors").exists()
+
+
+def test_trains_on_a_closed_loop_recording(tmp_path, capsys):
+    """Issue #21: frames recorded in closed loop (nlwfs.record_closed_loop, stored by
+    nlwfs.dataset.write_recording) are a training set like a generated one: nlwfs_train reads
+    the store, fits it (the training J falls), validates on the held-out runs and exports a
+    model the real-time reconstructor loads for that config."""
+    import re
+
+    import nlwfs
+    from nlwfs import dataset as D
+
+    cfg = tiny_config(r0_m=0.15, wind_ms=10.0, iterations=100)
+    mvm = nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50)
+    mvm.save(tmp_path / "m.safetensors")
+    rec = nlwfs.record_closed_loop(cfg, mvm, runs=10, seed=1, every=1, skip=10, progress=False)
+    D.write_recording(rec, tmp_path / "r.zarr", progress=False)
+    args = ["--data", str(tmp_path / "r.zarr"), "--mode", "cnn+mvm", "--name", "loop"]
+    args += ["--mvm", str(tmp_path / "m.safetensors"), "--out", str(tmp_path / "models")]
+    args += ["--epochs", "3", "--no-progress", "--no-onnx", "--threads", "1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    train_j = [float(x) for x in re.findall(r"train J ([\d.]+)", out)]
+    val_j = [float(x) for x in re.findall(r"val J ([\d.]+)", out)]
+    assert len(train_j) == 3 and train_j[-1] < 0.8 * train_j[0], out[-1500:]
+    assert len(val_j) == 3 and all(np.isfinite(val_j))
+    r = nlwfs.Reconstructor.load(tmp_path / "models" / "loop.safetensors", mvm=mvm)
+    c = r.reconstruct(rec.measurements[0])
+    assert c.shape == (nlwfs.Simulator(cfg).num_actuators,) and np.isfinite(c).all()
