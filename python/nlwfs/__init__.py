@@ -4,7 +4,7 @@ A Rust core (g-ODWFS optics, deformable mirror, photon noise, atmosphere, MVM an
 reconstructors) with a numpy-in, numpy-out Python front. Reproduces Landman & Haffert 2020.
 """
 
-from . import _native
+from . import _native, dataset
 from .closed_loop import LoopRecording, LoopResult, closed_loop, record_closed_loop
 from .config import PRESETS, Config
 from .cpu import cpu_features
@@ -25,5 +25,6 @@ __all__ = [
     "__version__",
     "closed_loop",
     "cpu_features",
+    "dataset",
     "record_closed_loop",
 ]
