@@ -14,6 +14,8 @@
 use crate::atmosphere::Atmosphere;
 use crate::config::SimConfig;
 use crate::error::{Error, Result};
+pub use crate::frame::{LoopInput, Reconstructor};
+pub use crate::noise::run_seed;
 use crate::noise::stream_rng;
 use crate::simulator::Simulator;
 use crate::strehl::PupilMetrics;
@@ -21,23 +23,6 @@ use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, Side};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
-
-/// What a reconstructor sees at one loop step.
-#[derive(Debug, Clone, Copy)]
-pub struct LoopInput<'a> {
-    /// Normalised differences, `2 x n_out x n_out` (x then y), 0 outside the valid pixels.
-    pub map: &'a [f32],
-    /// The valid-pixel measurement vector (x then y), `num_measurements`.
-    pub vector: &'a [f32],
-    /// The true residual phase (rad, `n x n`); only oracles may look at it.
-    pub residual_phase: &'a [f32],
-}
-
-/// A wavefront reconstructor usable in the loop: measurements in, DM coefficients out.
-pub trait Reconstructor: Send {
-    /// Write the coefficient estimate (`num_actuators`) into `out`.
-    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> Result<()>;
-}
 
 /// The best a DM can do: the least-squares fit of the true residual phase over the pupil
 /// (`c_hat = (F^T W F)^-1 F^T W phi_res`). With it the loop converges to the fitting error.
@@ -159,20 +144,6 @@ impl Reconstructor for OracleReconstructor {
     }
 }
 
-/// The dense MVM applier as a loop reconstructor: `c_hat = R s` on the measurement vector.
-impl Reconstructor for crate::mvm::FastMvm {
-    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
-        self.apply(input.vector, out)
-    }
-}
-
-/// The factored MVM as a loop reconstructor: `c_hat = G^-1 (A^T s)` on the measurement vector.
-impl Reconstructor for crate::mvm::FactoredMvm {
-    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> Result<()> {
-        self.apply(input.vector, out)
-    }
-}
-
 /// Per-step record of one closed-loop run.
 #[derive(Debug, Clone, Default)]
 pub struct LoopTrace {
@@ -182,17 +153,6 @@ pub struct LoopTrace {
     pub residual_rms: Vec<f32>,
     /// Number of actuator updates clipped at the stroke limit.
     pub clipped: u64,
-}
-
-/// Seed of one of the independent random streams of run `run` of an experiment.
-pub fn run_seed(seed: u64, run: u64, purpose: u64) -> u64 {
-    // SplitMix64 finaliser over the three words.
-    let mut z = seed
-        .wrapping_add(run.wrapping_mul(0x9E37_79B9_7F4A_7C15))
-        .wrapping_add(purpose.wrapping_mul(0xD1B5_4A32_D192_ED03));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }
 
 /// Closed-loop runner for one configuration (shares the simulator between runs).

@@ -1,7 +1,8 @@
 //! nlwfs-core: the pure-Rust core of nlwfs.
 //!
 //! Data flows one way: [`config`] -> [`simulator`] (deformable mirror + g-ODWFS + photon noise)
-//! -> measurements -> reconstructors -> DM commands.
+//! -> [`frame`] (the measurement frame and the [`frame::Reconstructor`] contract) ->
+//! reconstructors ([`mvm`], [`cnn`], [`reconstructor`]) -> DM commands -> [`closed_loop`].
 //!
 //! Conventions used everywhere:
 //! - Phases are radians at the sensing wavelength; lengths are metres; times are seconds.
@@ -15,6 +16,7 @@ pub mod config;
 pub mod cpu;
 pub mod dm;
 pub mod error;
+pub mod frame;
 pub mod grid;
 pub mod kernels;
 pub mod mvm;

@@ -809,6 +809,28 @@ fn check_same_calibration(stored: &SimConfig, expected: &SimConfig, path: &str) 
     ))
 }
 
+/// The dense MVM applier as a loop reconstructor: `c_hat = R s` on the measurement vector.
+impl crate::frame::Reconstructor for crate::mvm::FastMvm {
+    fn reconstruct(
+        &mut self,
+        input: &crate::frame::LoopInput<'_>,
+        out: &mut [f32],
+    ) -> crate::Result<()> {
+        self.apply(input.vector, out)
+    }
+}
+
+/// The factored MVM as a loop reconstructor: `c_hat = G^-1 (A^T s)` on the measurement vector.
+impl crate::frame::Reconstructor for crate::mvm::FactoredMvm {
+    fn reconstruct(
+        &mut self,
+        input: &crate::frame::LoopInput<'_>,
+        out: &mut [f32],
+    ) -> crate::Result<()> {
+        self.apply(input.vector, out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -710,6 +710,17 @@ fn poisson_fill(rng: &mut ChaCha8Rng, scale: f32, x: &mut [f32]) {
     fill_all::<false>(rng, scale, x)
 }
 
+/// Seed of one of the independent random streams of run `run` of an experiment.
+pub fn run_seed(seed: u64, run: u64, purpose: u64) -> u64 {
+    // SplitMix64 finaliser over the three words.
+    let mut z = seed
+        .wrapping_add(run.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(purpose.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

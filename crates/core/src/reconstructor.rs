@@ -18,12 +18,11 @@
 
 use std::sync::Arc;
 
-use crate::closed_loop::{LoopInput, Reconstructor};
 use crate::cnn::{BlockRunner, CnnForward, CnnInt8Forward, CnnMode, CnnModel};
 use crate::error::{Error, Result};
+use crate::frame::{gather_valid, normalized_differences, LoopInput, Reconstructor};
 use crate::grid::Grid;
 use crate::mvm::{FactoredMvm, FastMvm, FastMvmOptions, MvmWorker, Precision as MvmPrecision};
-use crate::simulator::{gather_valid, normalized_differences};
 
 /// What the reconstructor computes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

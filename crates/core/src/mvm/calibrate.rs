@@ -3,8 +3,8 @@
 //! set of random DM shapes.
 
 use super::{default_alphas, interaction_matrix, Mvm};
-use crate::closed_loop::run_seed;
 use crate::error::{Error, Result};
+use crate::noise::run_seed;
 use crate::noise::{normal, stream_rng, uniform};
 use crate::simulator::Simulator;
 use faer::Mat;
