@@ -425,7 +425,7 @@ def test_plan_settings_from_the_command_line() -> None:
         p.with_setting('modes=["cnn", "mlp"]')
     assert q.with_setting("fig7_photons=[1e4, 1e6]").fig7_photons == (1e4, 1e6)
     for bad, msg in [
-        ("epochs=many", "expected a int"),
+        ("epochs=many", "expected an integer"),
         ("nope=1", "no plan field 'nope'"),
         ("preset=quick", "no plan field 'preset'"),
         ("epochs", "FIELD=VALUE"),

@@ -231,9 +231,9 @@ class Plan:
         if val is None and "None" in str(fields[k].type):
             ok = True  # an optional setting switched off
         if not ok:
-            raise ValueError(
-                f"--plan {k}: expected a {type(old).__name__} like {old!r}, got {val!r}"
-            )
+            words = {"int": "an integer", "float": "a number", "str": "a string", "bool": "a bool"}
+            want = words.get(type(old).__name__, f"a {type(old).__name__}")
+            raise ValueError(f"--plan {k}: expected {want} like {old!r}, got {val!r}")
         if isinstance(old, float) and isinstance(val, int):
             val = float(val)
         return self.replace(**{k: val})
