@@ -96,3 +96,20 @@ def test_cli_record(tmp_path, capsys):
     assert "--mvm, --model" in capsys.readouterr().err
     assert cli.main([*base, "--oracle", "--out", out, "--overwrite", "--no-progress"]) == 0
     assert D.open(out).metadata["source"]["reconstructor"] == "oracle"
+
+
+def test_store_labelled_with_the_mvms_config(tmp_path):
+    """A recording at r0 = 15 cm labelled with the config its MVM was calibrated on: the store's
+    config hash is the MVM's (nlwfs train accepts the pair), the loop's conditions stay in
+    `source`; a label with another sensor is refused."""
+    cfg = nlwfs.Config.preset("quick", **TINY)
+    mvm = nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50)
+    loop = cfg.replace(r0_m=0.15, wind_ms=10.0, iterations=30)
+    rec = nlwfs.record_closed_loop(loop, mvm, runs=2, every=5, progress=False)
+    ds = D.write_recording(rec, tmp_path / "r.zarr", config=mvm.config, progress=False)
+    assert ds.metadata["config_hash"] == mvm.config_hash == cfg.hash() != loop.hash()
+    src = ds.metadata["source"]
+    assert src["r0_m"] == 0.15 and src["wind_ms"] == 10.0 and src["loop_config_hash"] == loop.hash()
+    with pytest.raises(ValueError, match="another sensor"):
+        D.write_recording(rec, tmp_path / "s.zarr", config=cfg.replace(photons=1e3))
+    assert not (tmp_path / "s.zarr").exists()

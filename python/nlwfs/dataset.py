@@ -1271,6 +1271,7 @@ def write_recording(
     val_fraction: float = VAL_FRACTION,
     overwrite: bool = False,
     progress: bool = True,
+    config: Config | None = None,
 ) -> Dataset:
     """Store a :class:`nlwfs.LoopRecording` (frames recorded in closed loop with their DM-fit
     targets, :func:`nlwfs.record_closed_loop`) as a dataset that ``nlwfs train`` reads like a
@@ -1282,6 +1283,13 @@ def write_recording(
     recorded. Chunks are written and marked complete one by one, so an interrupted write leaves
     an incomplete store that :func:`open` refuses; it cannot be resumed (nothing here can
     recompute the frames): write it again with ``overwrite=True``.
+
+    ``config``: the system the store is labelled with (default: the recording's own). The loop's
+    seeing, wind and length are conditions of the recording (kept in ``source``), not of the
+    sensor, while ``nlwfs train`` refuses an MVM whose config hash differs from the store's: to
+    train a CNN+MVM on top of an MVM calibrated on, say, the preset's config, label the store
+    with that config (``config=mvm.config``). It must describe the same sensor, DM and noise
+    (:meth:`Config.sensor_hash`).
     """
     from .closed_loop import LoopRecording
 
@@ -1295,6 +1303,16 @@ def write_recording(
     if not (isinstance(val_fraction, int | float) and 0.0 < float(val_fraction) < 1.0):
         raise ValueError(f"`val_fraction` must be in (0, 1), got {val_fraction!r}")
     cfg = recording.config
+    if config is not None:
+        if not isinstance(config, Config):
+            raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
+        if config.sensor_hash() != cfg.sensor_hash():
+            raise ValueError(
+                "`config` describes another sensor, DM or noise than the recording's (sensor "
+                f"hash {config.sensor_hash()} vs {cfg.sensor_hash()}); only the atmosphere and "
+                "loop fields may differ"
+            )
+    label = cfg if config is None else config
     m, n_act = cfg.output_pixels, _num_actuators(cfg)
     meas = np.ascontiguousarray(recording.measurements, dtype=np.float32)
     coeffs = np.ascontiguousarray(recording.coefficients, dtype=np.float32)
@@ -1325,6 +1343,8 @@ def write_recording(
         "iterations": cfg.iterations,
         "r0_m": cfg.r0_m,
         "wind_ms": cfg.wind_ms,
+        "outer_scale_m": cfg.outer_scale_m,
+        "loop_config_hash": cfg.hash(),
         "photons": recording.photons,
         "regularisation": recording.regularisation,
         "split": how,
@@ -1351,7 +1371,7 @@ def write_recording(
         shutil.rmtree(p)
     lo = float(max(sigma.min(), 1e-12))
     meta = _create(
-        cfg,
+        label,
         n,
         p,
         recording.seed,
@@ -1436,12 +1456,17 @@ def _cmd_record(args: argparse.Namespace, config_from_args: Callable[..., Config
         regularisation=args.regularisation,
         progress=not args.no_progress,
     )
+    # Labelled with the MVM's config when there is one (a CNN+MVM then trains on top of it).
+    label = (
+        mvm.config if mvm is not None and mvm.config.sensor_hash() == cfg.sensor_hash() else None
+    )
     ds = write_recording(
         rec,
         args.out,
         chunk_size=args.chunk_size,
         overwrite=args.overwrite,
         progress=not args.no_progress,
+        config=label,
     )
     md = ds.metadata
     tail = rec.strehl[:, -min(100, rec.strehl.shape[1]) :].mean() * 100

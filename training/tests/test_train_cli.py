@@ -90,11 +90,13 @@ def test_trains_on_a_closed_loop_recording(tmp_path, capsys):
     import nlwfs
     from nlwfs import dataset as D
 
-    cfg = tiny_config(r0_m=0.15, wind_ms=10.0, iterations=100)
+    cfg = tiny_config()
     mvm = nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50)
     mvm.save(tmp_path / "m.safetensors")
-    rec = nlwfs.record_closed_loop(cfg, mvm, runs=10, seed=1, every=1, skip=10, progress=False)
-    D.write_recording(rec, tmp_path / "r.zarr", progress=False)
+    loop = cfg.replace(r0_m=0.15, wind_ms=10.0, iterations=100)  # bad seeing: not the MVM's
+    rec = nlwfs.record_closed_loop(loop, mvm, runs=10, seed=1, every=1, skip=10, progress=False)
+    # Labelled with the MVM's config, so that the CNN+MVM trains on top of that MVM.
+    D.write_recording(rec, tmp_path / "r.zarr", progress=False, config=mvm.config)
     args = ["--data", str(tmp_path / "r.zarr"), "--mode", "cnn+mvm", "--name", "loop"]
     args += ["--mvm", str(tmp_path / "m.safetensors"), "--out", str(tmp_path / "models")]
     args += ["--epochs", "3", "--no-progress", "--no-onnx", "--threads", "1"]
