@@ -106,6 +106,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="BatchNorm after the 1x1 conv too (3,512,316 parameters at paper size)",
     )
     p.add_argument("--threads", type=int, help="torch threads (default: torch's choice)")
+    p.add_argument(
+        "--init",
+        default="",
+        metavar="CKPT",
+        help="start from the best weights of this checkpoint (<name>.ckpt.pt), e.g. to retrain a "
+        "model on frames recorded in its own closed loop (nlwfs dataset record)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--overwrite", action="store_true", help="discard an existing checkpoint")
     p.add_argument("--export-only", action="store_true", help="export the checkpoint's best")
@@ -153,6 +160,7 @@ def _run(args: argparse.Namespace) -> int:
         onnx=not args.no_onnx,
         calibration_samples=args.calibration_samples,
         calibration_percentile=args.calibration_percentile,
+        init=args.init,
     )
     paths = RunPaths(Path(args.out), args.name or default_name(args.mode))
     if args.export_only:

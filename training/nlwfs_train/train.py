@@ -79,6 +79,7 @@ _MATH_FIELDS = (
     "eps",
     "seed",
     "head_batchnorm",
+    "init",
 )
 IN_MEMORY = ("auto", "on", "off")
 COMPILE_MODES = ("", "default", "reduce-overhead", "max-autotune")
@@ -123,6 +124,10 @@ class TrainConfig:
     onnx: bool = True
     calibration_samples: int = 2048
     calibration_percentile: float = 99.99
+    #: A checkpoint (``<name>.ckpt.pt``) whose best weights start this run instead of the
+    #: seeded initialisation: retraining a model on new data (e.g. frames recorded in its own
+    #: closed loop, ``nlwfs dataset record``). The optimiser and schedule start afresh. "" = off.
+    init: str = ""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -231,9 +236,11 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 def _check_resumable(ck: dict[str, Any], cfg: TrainConfig, data_id: dict, mvm_id: Any) -> None:
     problems = []
     old = ck["train_config"]
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
     for k in _MATH_FIELDS:
-        if old.get(k) != getattr(cfg, k):
-            problems.append(f"{k}: checkpoint {old.get(k)!r}, now {getattr(cfg, k)!r}")
+        was = old.get(k, defaults[k])  # fields newer than the checkpoint had their default
+        if was != getattr(cfg, k):
+            problems.append(f"{k}: checkpoint {was!r}, now {getattr(cfg, k)!r}")
     for k, v in data_id.items():
         if ck["data"].get(k) != v:
             problems.append(f"data {k}: checkpoint {ck['data'].get(k)!r}, now {v!r}")
@@ -245,6 +252,46 @@ def _check_resumable(ck: dict[str, Any], cfg: TrainConfig, data_id: dict, mvm_id
         raise ValueError(
             "cannot resume, the run differs from the checkpoint: " + "; ".join(problems)
         )
+
+
+def _init_from(
+    module: torch.nn.Module,
+    path: str,
+    data: TrainingData,
+    cfg: TrainConfig,
+    log: Callable[[str], None],
+) -> None:
+    """Load the best weights of the checkpoint at ``path`` into ``module`` (a ``ValueError``
+    names what differs: mode, image size, modes, head BatchNorm)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"--init: no checkpoint at {p}")
+    ck = load_checkpoint(p)
+    old = ck["train_config"]
+    state = ck.get("best_model") or ck["model"]
+    problems = [
+        f"{k}: {path} has {old.get(k)!r}, this run {getattr(cfg, k)!r}"
+        for k in ("mode", "head_batchnorm")
+        if old.get(k) != getattr(cfg, k)
+    ]
+    own = module.state_dict()
+    shapes = [
+        f"{k}: {tuple(v.shape)} vs {tuple(own[k].shape)}"
+        for k, v in state.items()
+        if k in own and tuple(v.shape) != tuple(own[k].shape)
+    ]
+    if shapes:
+        problems.append(
+            f"weights of another size (image {data.n} px, {data.num_modes} modes here): "
+            + ", ".join(shapes[:3])
+        )
+    if problems or set(state) != set(own):
+        raise ValueError(f"--init {path} does not fit this run: " + "; ".join(problems or ["keys"]))
+    module.load_state_dict(state)
+    log(
+        f"initialised from {p} (its best, epoch {ck.get('best_epoch')}, val J "
+        f"{ck.get('best_val_loss', float('nan')):.5g} on its own data)"
+    )
 
 
 # -- evaluation --------------------------------------------------------------------------------
@@ -603,6 +650,8 @@ def _train(
         )
     elif resume:
         log(f"no checkpoint at {paths.checkpoint}; starting from scratch")
+    if cfg.init and start_epoch == 0:
+        _init_from(module, cfg.init, data, cfg, log)
 
     model: torch.nn.Module = module
     if dist.active:

@@ -109,3 +109,33 @@ def test_trains_on_a_closed_loop_recording(tmp_path, capsys):
     r = nlwfs.Reconstructor.load(tmp_path / "models" / "loop.safetensors", mvm=mvm)
     c = r.reconstruct(rec.measurements[0])
     assert c.shape == (nlwfs.Simulator(cfg).num_actuators,) and np.isfinite(c).all()
+
+
+def test_init_starts_from_a_checkpoint(tmp_path, fake_store, mvm_npz, capsys):
+    """--init CKPT: the run starts from that checkpoint's best weights (at a learning rate of
+    1e-12 the result is the same network); a checkpoint of another mode is refused by name."""
+    import nlwfs
+
+    base = ["--data", fake_store, "--out", str(tmp_path), "--no-progress", "--no-onnx"]
+    base += ["--threads", "1", "--mode", "cnn", "--epochs", "1"]
+    assert main([*base, "--name", "a"]) == 0
+    ck = str(tmp_path / "a.ckpt.pt")
+    assert main([*base, "--name", "b", "--lr", "1e-12", "--init", ck]) == 0
+    assert "initialised from" in capsys.readouterr().out
+    assert main([*base, "--name", "c", "--lr", "1e-12"]) == 0
+    # The learned weights (not the BatchNorm running statistics, re-averaged over one more
+    # epoch): b's are a's best to within Adam's 1e-12 steps; c, a fresh start, has others.
+    w = {k: load_checkpoint(tmp_path / f"{k}.ckpt.pt")["best_model"] for k in "abc"}
+    learned = [k for k in w["a"] if "running" not in k and "num_batches" not in k]
+    assert learned
+    for k in learned:
+        scale = float(w["a"][k].abs().max()) + 1e-12
+        assert float((w["b"][k] - w["a"][k]).abs().max()) < 1e-6 * scale, k
+    # a took 5 Adam steps of ~1e-3 from the seeded start that c kept.
+    assert max(float((w["c"][k] - w["a"][k]).abs().max()) for k in learned) > 1e-3
+    x = np.zeros((2, 8, 8), np.float32)
+    assert nlwfs.Reconstructor.load(tmp_path / "b.safetensors").reconstruct(x).shape == (16,)
+    capsys.readouterr()
+    other = [*base[:-4], "--mode", "cnn+mvm", "--mvm", mvm_npz, "--epochs", "1", "--name", "d"]
+    assert main([*other, "--init", ck]) == 2
+    assert "mode" in capsys.readouterr().err
