@@ -113,3 +113,48 @@ def test_store_labelled_with_the_mvms_config(tmp_path):
     with pytest.raises(ValueError, match="another sensor"):
         D.write_recording(rec, tmp_path / "s.zarr", config=cfg.replace(photons=1e3))
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_several_conditions_in_one_store(tmp_path, capsys):
+    """Recordings at several (r0, wind) conditions go into one store: runs numbered apart, every
+    condition validated (its last runs), the conditions listed in source['parts']; different
+    conditions need a label, different sensors are refused."""
+    cfg = nlwfs.Config.preset("quick", **TINY, iterations=40)
+    mvm = nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50)
+    recs = [
+        nlwfs.record_closed_loop(cfg.replace(r0_m=r0, wind_ms=v), mvm, runs=5, every=8)
+        for r0, v in ((0.2, 5.0), (0.1, 10.0))
+    ]
+    with pytest.raises(ValueError, match="pass config="):
+        D.write_recording(recs, tmp_path / "x.zarr", progress=False)
+    ds = D.write_recording(recs, tmp_path / "r.zarr", config=mvm.config, progress=False)
+    assert len(ds) == 2 * 5 * 5
+    assert ds.measurements[:].tobytes() == np.concatenate([r.measurements for r in recs]).tobytes()
+    parts = ds.metadata["source"]["parts"]
+    assert [(p["r0_m"], p["wind_ms"], p["runs"]) for p in parts] == [(0.2, 5.0, 5), (0.1, 10.0, 5)]
+    # Runs 0-4 (first condition) and 5-9 (second): runs 4 and 9 validate.
+    run_of = np.concatenate([recs[0].run, recs[1].run + 5])
+    assert sorted(set(run_of[ds.val_indices])) == [4, 9]
+    other = nlwfs.record_closed_loop(cfg.replace(photons=1e3), "oracle", runs=2, every=8)
+    with pytest.raises(ValueError, match="different sensors"):
+        D.write_recording([recs[0], other], tmp_path / "y.zarr", config=mvm.config)
+    # The command line: --condition, repeated.
+    mvm.save(tmp_path / "m.safetensors")
+    sets = [a for k, v in {**TINY, "iterations": 40}.items() for a in ("--set", f"{k}={v}")]
+    argv = [
+        "dataset",
+        "record",
+        "--preset",
+        "quick",
+        *sets,
+        "--mvm",
+        str(tmp_path / "m.safetensors"),
+    ]
+    argv += ["--condition", "20:5", "--condition", "10:10", "--runs", "5", "--every", "8"]
+    assert cli.main([*argv, "--out", str(tmp_path / "c.zarr"), "--no-progress"]) == 0
+    assert "50 frames (40 train / 10 val) from 10 runs" in capsys.readouterr().out
+    c = D.open(tmp_path / "c.zarr")
+    assert c.measurements[:].tobytes() == ds.measurements[:].tobytes()
+    assert c.metadata["config_hash"] == mvm.config_hash
+    assert cli.main([*argv, "--condition", "abc", "--out", str(tmp_path / "d.zarr")]) == 2
+    assert "R0_CM:WIND_MS" in capsys.readouterr().err

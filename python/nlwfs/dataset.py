@@ -1264,6 +1264,60 @@ def open(path: str | os.PathLike[str], allow_incomplete: bool = False) -> Datase
 
 
 # -- recorded samples -----------------------------------------------------------------------------
+def _concatenate(
+    parts: list[Any], config: Config | None
+) -> tuple[Any, list[dict[str, Any]], NDArray[np.int64]]:
+    """One LoopRecording of several (same sensor; runs renumbered apart, in order), each part's
+    conditions, and the part of every frame."""
+    import dataclasses
+
+    first = parts[0]
+    for r in parts[1:]:
+        if r.config.sensor_hash() != first.config.sensor_hash():
+            raise ValueError("the recordings describe different sensors, DMs or noise")
+    if config is None and len({r.config.hash() for r in parts}) > 1:
+        raise ValueError(
+            "recordings at different conditions: pass config= to label the store (e.g. the "
+            "MVM's config, mvm.config)"
+        )
+    offset, runs = 0, []
+    for r in parts:
+        runs.append(r.run - (r.run.min() if len(r) else 0) + offset)
+        offset += int(r.strehl.shape[0])
+    cat = dataclasses.replace(
+        first,
+        reconstructor=" / ".join(dict.fromkeys(r.reconstructor for r in parts)),
+        measurements=np.concatenate([r.measurements for r in parts]),
+        coefficients=np.concatenate([r.coefficients for r in parts]),
+        run=np.concatenate(runs).astype(np.int64),
+        step=np.concatenate([r.step for r in parts]),
+        residual_rms=np.concatenate([r.residual_rms for r in parts]),
+        strehl=(
+            np.concatenate([r.strehl for r in parts])
+            if _same_len(parts)
+            else np.zeros((0, 0), np.float32)
+        ),
+    )
+    conditions = [
+        {
+            "r0_m": r.config.r0_m,
+            "wind_ms": r.config.wind_ms,
+            "runs": int(r.strehl.shape[0]),
+            "frames": len(r),
+            "loop_seed": r.seed,
+            "reconstructor": r.reconstructor,
+            "loop_config_hash": r.config.hash(),
+        }
+        for r in parts
+    ]
+    part = np.concatenate([np.full(len(r), i, np.int64) for i, r in enumerate(parts)])
+    return cat, conditions, part
+
+
+def _same_len(parts: list[Any]) -> bool:
+    return len({r.strehl.shape[1] for r in parts}) == 1
+
+
 def write_recording(
     recording: Any,
     path: str | os.PathLike[str],
@@ -1282,7 +1336,9 @@ def write_recording(
     sample (seeded, as a generated set). The metadata's ``source`` says how the frames were
     recorded. Chunks are written and marked complete one by one, so an interrupted write leaves
     an incomplete store that :func:`open` refuses; it cannot be resumed (nothing here can
-    recompute the frames): write it again with ``overwrite=True``.
+    recompute the frames): write it again with ``overwrite=True``. A list of recordings (the
+    same sensor, e.g. one per seeing and wind condition) is stored as one set, its runs numbered
+    apart so that the split by run stays one; ``source["parts"]`` lists each part's conditions.
 
     ``config``: the system the store is labelled with (default: the recording's own). The loop's
     seeing, wind and length are conditions of the recording (kept in ``source``), not of the
@@ -1293,10 +1349,17 @@ def write_recording(
     """
     from .closed_loop import LoopRecording
 
-    if not isinstance(recording, LoopRecording):
+    parts = list(recording) if isinstance(recording, list | tuple) else [recording]
+    if not parts or not all(isinstance(r, LoopRecording) for r in parts):
         raise ValueError(
-            f"`recording` must be an nlwfs.LoopRecording, got {type(recording).__name__}"
+            "`recording` must be an nlwfs.LoopRecording or a list of them, got "
+            f"{type(recording).__name__}"
         )
+    conditions, part = None, None
+    if len(parts) > 1:
+        recording, conditions, part = _concatenate(parts, config)
+    else:
+        recording = parts[0]
     n = len(recording)
     if n < 2:
         raise ValueError(f"the recording holds {n} frames; a dataset needs at least 2")
@@ -1325,14 +1388,26 @@ def write_recording(
         raise ValueError("the recording holds NaN or infinite values")
     sigma = np.sqrt(np.mean(coeffs.astype(np.float64) ** 2, axis=1))
     runs = np.unique(recording.run)
-    if runs.size >= 2:
-        n_val_runs = max(1, round(float(val_fraction) * runs.size))
-        is_val = np.isin(recording.run, runs[-n_val_runs:])
-        split = (np.flatnonzero(~is_val).astype(np.int64), np.flatnonzero(is_val).astype(np.int64))
-        how = f"by run: runs {runs[-n_val_runs:].min()}..{runs.max()} are validation"
+    # Validation: the last val_fraction of the runs of each condition (part), at least one of
+    # every part that has two or more, so that every condition is validated.
+    part_of = np.zeros(n, np.int64) if part is None else part
+    is_val = np.zeros(n, bool)
+    val_runs: list[int] = []
+    for q in np.unique(part_of):
+        rq = np.unique(recording.run[part_of == q])
+        if rq.size >= 2:
+            last = rq[-max(1, round(float(val_fraction) * rq.size)) :]
+            val_runs += [int(x) for x in last]
+            is_val |= np.isin(recording.run, last)
+    if is_val.any():
+        split: tuple[NDArray[np.int64], NDArray[np.int64]] | None = (
+            np.flatnonzero(~is_val).astype(np.int64),
+            np.flatnonzero(is_val).astype(np.int64),
+        )
+        how = f"by run: {len(val_runs)} of {runs.size} runs validate (the last of each condition)"
     else:
         split = None
-        how = "by sample (one run), seeded"
+        how = "by sample (one run per condition), seeded"
     src = {
         "kind": "closed_loop",
         "reconstructor": recording.reconstructor,
@@ -1341,16 +1416,25 @@ def write_recording(
         "skip": recording.skip,
         "every": recording.every,
         "iterations": cfg.iterations,
-        "r0_m": cfg.r0_m,
-        "wind_ms": cfg.wind_ms,
+        # One condition, or None with the conditions of each part in `parts`.
+        "r0_m": None if conditions else cfg.r0_m,
+        "wind_ms": None if conditions else cfg.wind_ms,
         "outer_scale_m": cfg.outer_scale_m,
-        "loop_config_hash": cfg.hash(),
+        "loop_config_hash": None if conditions else cfg.hash(),
         "photons": recording.photons,
         "regularisation": recording.regularisation,
         "split": how,
+        "parts": conditions,
         "sampling": (
-            f"closed loop ({recording.reconstructor}): runs {int(runs.min())}..{int(runs.max())} "
-            f"of nlwfs.closed_loop seed {recording.seed}, steps {recording.skip}, "
+            f"closed loop ({recording.reconstructor}): "
+            + (
+                f"{len(conditions)} conditions (r0, v) = "
+                + ", ".join(f"({c['r0_m'] * 100:g} cm, {c['wind_ms']:g} m/s)" for c in conditions)
+                + f", {int(runs.size)} runs in all"
+                if conditions
+                else f"runs {int(runs.min())}..{int(runs.max())}"
+            )
+            + f" of nlwfs.closed_loop seed {recording.seed}, steps {recording.skip}, "
             f"{recording.skip + recording.every}, ...; frames as the reconstructor saw them, "
             "targets the regularised least-squares DM fit of the piston-free residual phase "
             f"(regularisation {recording.regularisation:g}); split {how}"
@@ -1445,23 +1529,38 @@ def _cmd_record(args: argparse.Namespace, config_from_args: Callable[..., Config
         rec_obj = mvm
     else:
         raise ValueError("pass the loop's reconstructor: --mvm, --model (with --mvm) or --oracle")
+    conds = [cfg]
+    if args.condition:
+        conds = []
+        for c in args.condition:
+            try:
+                r0_cm, v = (float(x) for x in c.split(":"))
+            except ValueError:
+                raise ValueError(f"--condition {c!r}: expected R0_CM:WIND_MS, e.g. 10:5") from None
+            conds.append(cfg.replace(r0_m=r0_cm / 100.0, wind_ms=v))
     t0 = time.perf_counter()
-    rec = record_closed_loop(
-        cfg,
-        rec_obj,
-        runs=args.runs,
-        seed=args.seed,
-        every=args.every,
-        skip=args.skip,
-        regularisation=args.regularisation,
-        progress=not args.no_progress,
-    )
+    recs = [
+        record_closed_loop(
+            c,
+            rec_obj,
+            runs=args.runs,
+            seed=args.seed,
+            every=args.every,
+            skip=args.skip,
+            regularisation=args.regularisation,
+            progress=not args.no_progress,
+        )
+        for c in conds
+    ]
+    rec = recs[0]
     # Labelled with the MVM's config when there is one (a CNN+MVM then trains on top of it).
-    label = (
-        mvm.config if mvm is not None and mvm.config.sensor_hash() == cfg.sensor_hash() else None
-    )
+    label = None
+    if mvm is not None and mvm.config.sensor_hash() == cfg.sensor_hash():
+        label = mvm.config.replace(name=cfg.name)
+    if label is None and len(recs) > 1:
+        label = cfg  # the conditions differ: the store carries the command line's config
     ds = write_recording(
-        rec,
+        recs if len(recs) > 1 else rec,
         args.out,
         chunk_size=args.chunk_size,
         overwrite=args.overwrite,
@@ -1469,11 +1568,13 @@ def _cmd_record(args: argparse.Namespace, config_from_args: Callable[..., Config
         config=label,
     )
     md = ds.metadata
-    tail = rec.strehl[:, -min(100, rec.strehl.shape[1]) :].mean() * 100
+    tails = ", ".join(
+        f"{r.strehl[:, -min(100, r.strehl.shape[1]) :].mean() * 100:.1f}" for r in recs
+    )
     print(
-        f"{len(ds)} frames ({md['n_train']} train / {md['n_val']} val) from {args.runs} runs of "
-        f"{rec.reconstructor} in {args.out}; loop Strehl {tail:.1f} % (last 100 steps); "
-        f"{time.perf_counter() - t0:.1f} s"
+        f"{len(ds)} frames ({md['n_train']} train / {md['n_val']} val) from "
+        f"{args.runs * len(recs)} runs of {rec.reconstructor} in {args.out}; loop Strehl "
+        f"{tails} % (last 100 steps); {time.perf_counter() - t0:.1f} s"
     )
     return 0
 
@@ -1591,7 +1692,15 @@ def add_cli(
         "--mvm",
         help="the MVM (safetensors): the loop's reconstructor, or the MVM of a CNN+MVM --model",
     )
-    r.add_argument("--runs", type=int, default=20, help="closed-loop runs (default 20)")
+    r.add_argument(
+        "--condition",
+        action="append",
+        metavar="R0_CM:WIND_MS",
+        help="record at this seeing (r0 in cm at 550 nm) and wind (m/s) instead of the config's; "
+        "repeatable: all conditions go into one store (e.g. Table 2's: --condition 20:0 "
+        "--condition 20:5 ... --condition 6.7:10)",
+    )
+    r.add_argument("--runs", type=int, default=20, help="closed-loop runs per condition (20)")
     r.add_argument("--seed", type=int, default=0, help="closed_loop seed")
     r.add_argument("--every", type=int, default=10, help="keep every EVERY-th step")
     r.add_argument("--skip", type=int, default=0, help="first step kept")
