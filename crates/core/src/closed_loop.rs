@@ -350,7 +350,7 @@ impl<'a> LoopRunner<'a> {
         let mut fit = oracle.clone();
         let mut atm = Atmosphere::new(&self.cfg, run_seed(seed, run, 1))?;
         let mut observe = |k: usize, input: &LoopInput<'_>| -> Result<()> {
-            if k < skip || (k - skip) % every != 0 {
+            if k < skip || !(k - skip).is_multiple_of(every) {
                 return Ok(());
             }
             out.steps.push(k);
