@@ -41,6 +41,7 @@
 //! [`Precision::I8`] (exact integer dot products with a 16-bit quantised input, whose own
 //! error is negligible) is kept as the fastest, approximate option.
 
+mod applier;
 mod calibrate;
 mod factored;
 mod kernels;
@@ -48,6 +49,7 @@ mod symmetric;
 mod worker;
 
 pub use crate::cpu::Tier;
+pub use applier::{Applier, ApplyKind};
 pub use calibrate::{
     calibrate, simulator_interaction_matrix, validation_coefficients, CalibrationOptions,
 };

@@ -7,9 +7,7 @@
 use nlwfs_core::closed_loop::{
     LoopInput, LoopRunner, LoopTrace, OracleReconstructor, Reconstructor,
 };
-use nlwfs_core::mvm::{
-    CalibrationOptions, FactoredMvm, FactoredOptions, FastMvm, FastMvmOptions, Precision,
-};
+use nlwfs_core::mvm::{Applier, ApplyKind, CalibrationOptions, Precision};
 use nlwfs_core::noise::stream_rng;
 use nlwfs_core::reconstructor::{
     CnnPrecision, MvmWeights, RealtimeReconstructor, ReconstructorSpec,
@@ -342,119 +340,9 @@ impl Simulator {
     }
 }
 
-/// The real-time applier of an `Mvm`: a dense `R` at some precision, or the factored form.
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum ApplyKind {
-    Dense(Precision),
-    /// `G^-1 (A^T s)`, int16 sparse `A`, fp32 `G^-1`, one thread.
-    Factored,
-}
-
+/// A precision name parsed by the core (`ApplyKind`'s `FromStr`), as a `ValueError`.
 fn precision(name: &str) -> PyResult<ApplyKind> {
-    match name {
-        "fp32" | "f32" => Ok(ApplyKind::Dense(Precision::F32)),
-        "int16" | "i16" => Ok(ApplyKind::Dense(Precision::I16)),
-        "int8" | "i8" => Ok(ApplyKind::Dense(Precision::I8)),
-        "int16-factored" => Ok(ApplyKind::Factored),
-        other => Err(PyValueError::new_err(format!(
-            "precision must be 'fp32', 'int16', 'int16-factored' or 'int8', got {other:?}"
-        ))),
-    }
-}
-
-enum Applier {
-    Dense(FastMvm),
-    Factored(FactoredMvm),
-}
-
-impl Applier {
-    fn build(
-        mvm: &nlwfs_core::mvm::Mvm,
-        kind: ApplyKind,
-        threads: usize,
-    ) -> nlwfs_core::Result<Self> {
-        match kind {
-            ApplyKind::Dense(precision) => Ok(Applier::Dense(mvm.fast(FastMvmOptions {
-                precision,
-                threads,
-                ..FastMvmOptions::default()
-            })?)),
-            ApplyKind::Factored => {
-                if threads != 1 {
-                    return Err(Error::value(
-                        "threads",
-                        format!("precision 'int16-factored' runs on one thread, got {threads}"),
-                    ));
-                }
-                // The y map in column-major order (fewer chunks), if the geometry is known.
-                let order = match mvm.config() {
-                    Some(cfg) => {
-                        let cfg = cfg?;
-                        Some(nlwfs_core::mvm::y_column_major_order(
-                            &nlwfs_core::Simulator::valid_mask_for(&cfg),
-                            cfg.output_pixels,
-                        )?)
-                    }
-                    None => None,
-                };
-                let f = mvm.factored(order.as_deref(), FactoredOptions::default())?;
-                Ok(Applier::Factored(f))
-            }
-        }
-    }
-
-    /// An independent applier (one per closed-loop run), one thread.
-    fn for_loop(&self, mvm: &nlwfs_core::mvm::Mvm) -> nlwfs_core::Result<Self> {
-        match self {
-            Applier::Dense(f) => Ok(Applier::Dense(mvm.fast(FastMvmOptions {
-                precision: f.precision(),
-                threads: 1,
-                ..FastMvmOptions::default()
-            })?)),
-            Applier::Factored(f) => Ok(Applier::Factored(f.try_clone()?)),
-        }
-    }
-
-    fn apply(&self, s: &[f32], out: &mut [f32]) -> nlwfs_core::Result<()> {
-        match self {
-            Applier::Dense(f) => f.apply(s, out),
-            Applier::Factored(f) => f.apply(s, out),
-        }
-    }
-
-    fn name(&self) -> &'static str {
-        match self {
-            Applier::Dense(f) => match f.precision() {
-                Precision::F32 => "fp32",
-                Precision::I16 => "int16",
-                Precision::I8 => "int8",
-            },
-            Applier::Factored(_) => "int16-factored",
-        }
-    }
-
-    fn threads(&self) -> usize {
-        match self {
-            Applier::Dense(f) => f.threads(),
-            Applier::Factored(_) => 1,
-        }
-    }
-
-    fn weight_bytes(&self) -> usize {
-        match self {
-            Applier::Dense(f) => f.weight_bytes(),
-            Applier::Factored(f) => f.weight_bytes(),
-        }
-    }
-
-    /// The precision of the dense `R` a `Reconstructor` is given next to the factored form
-    /// (which it uses instead when present).
-    fn dense_precision(&self) -> Precision {
-        match self {
-            Applier::Dense(f) => f.precision(),
-            Applier::Factored(_) => Precision::I16,
-        }
-    }
+    name.parse::<ApplyKind>().map_err(to_py)
 }
 
 /// The linear MVM reconstructor (interaction matrix, Tikhonov inverse, fast apply).
@@ -576,7 +464,7 @@ impl Mvm {
     }
     #[getter]
     fn precision(&self) -> &'static str {
-        self.fast.name()
+        self.fast.kind().as_str()
     }
     #[getter]
     fn threads(&self) -> usize {
@@ -668,9 +556,9 @@ impl PyRealtime {
         let weights = match mvm {
             Some(m) => {
                 let m = m.get();
-                let factored = match &m.fast {
-                    Applier::Factored(f) => Some(Arc::new(f.try_clone().map_err(to_py)?)),
-                    Applier::Dense(_) => None,
+                let factored = match m.fast.factored() {
+                    Some(f) => Some(Arc::new(f.try_clone().map_err(to_py)?)),
+                    None => None,
                 };
                 Some(MvmWeights {
                     r: Arc::new(m.mvm.r_row_major()),
@@ -781,15 +669,6 @@ impl PyRealtime {
 fn cnn_metadata(py: Python<'_>, path: std::path::PathBuf) -> PyResult<HashMap<String, String>> {
     py.detach(|| nlwfs_core::cnn::CnnModel::load(path, None).map(|m| m.metadata().clone()))
         .map_err(to_py)
-}
-
-/// The MVM as a loop reconstructor (its precision, one thread per run).
-struct MvmLoop(Applier);
-
-impl Reconstructor for MvmLoop {
-    fn reconstruct(&mut self, input: &LoopInput<'_>, out: &mut [f32]) -> nlwfs_core::Result<()> {
-        self.0.apply(input.vector, out)
-    }
 }
 
 /// A Python callable `f(map: (2, m, m) float32) -> (n_act,) float32` as a loop reconstructor.
@@ -967,7 +846,7 @@ impl<'a> NativeLoop<'a> {
                     .ok_or_else(|| Error::value("oracle", "not built"))?
                     .clone(),
             )),
-            NativeLoop::Mvm(m) => Ok(Box::new(MvmLoop(m.fast.for_loop(&m.mvm)?))),
+            NativeLoop::Mvm(m) => Ok(Box::new(m.fast.for_loop(&m.mvm)?)),
             NativeLoop::Realtime(spec) => Ok(Box::new(spec.build()?)),
         }
     }
