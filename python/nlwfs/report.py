@@ -269,6 +269,7 @@ def _table2_plot(
     for i, r0 in enumerate(r0s):
         for j, v in enumerate(vs):
             ax = fig.add_subplot(len(r0s), len(vs), i * len(vs) + j + 1)
+            tuned = ""
             for rec in RECS:
                 row = ix.get((beta, r0, v, rec))
                 if row is None or row.get("same_as"):
@@ -277,11 +278,13 @@ def _table2_plot(
                 if s is None:
                     continue
                 t = np.arange(s.shape[1]) / loop_hz * 1e3
-                lab = rec if rec != MVM_TUNED else f"MVM, alpha {row['alpha']:.2g}"
+                lab = rec if rec != MVM_TUNED else "MVM, tuned alpha"
+                if rec == MVM_TUNED:
+                    tuned = f", tuned alpha {row['alpha']:.2g}"
                 ax.plot(t, 100 * s.mean(axis=0), lw=1, color=COLORS[rec], label=lab)
                 lo, hi = np.percentile(100 * s, [16, 84], axis=0)
                 ax.fill_between(t, lo, hi, color=COLORS[rec], alpha=0.18, lw=0)
-            ax.set_title(f"beta {beta}, r0 {r0:g} cm, v {v:g} m/s", fontsize=9)
+            ax.set_title(f"beta {beta}, r0 {r0:g} cm, v {v:g} m/s{tuned}", fontsize=9)
             ax.set_ylim(0, 100)
             if i == len(r0s) - 1:
                 ax.set_xlabel("time (ms)")
@@ -721,7 +724,9 @@ def write_report(out: Path, plan: Plan, stamps: dict[str, Any]) -> dict[str, Any
         figs.append((name, f"Table 2 / Fig. 6, beta {b}: Strehl vs time, mean and 16-84 % band"))
     if f7_all:
         _fig7_plot(f7_all, figd / "fig7.png")
-        figs.append(("fig7.png", "Fig. 7: Strehl vs photons per frame (beta 1/3)"))
+        figs.append(
+            ("fig7.png", f"Fig. 7: Strehl vs photons per frame (beta {beta_label(plan.fig7_beta)})")
+        )
 
     results = {
         "preset": plan.preset,

@@ -296,8 +296,9 @@ class Plan:
         n_cond = len(self.conditions())
         n_f7 = len(self.fig7_fluxes()) * len(self.fig7_conditions)
         scan = (n_cond + n_f7) * len(self.alpha_factors) * self.scan_runs * it * mvm_ms
-        t2 = n_cond * self.runs * it * (2 * mvm_ms + 2 * cnn_ms)
-        f7 = n_f7 * self.runs * it * (2 * mvm_ms + cnn_ms)
+        n_cnn = len(self.modes)  # CNN and/or CNN+MVM next to the MVM and the tuned MVM
+        t2 = n_cond * self.runs * it * (2 * mvm_ms + n_cnn * cnn_ms)
+        f7 = n_f7 * self.runs * it * (2 * mvm_ms + ("cnn+mvm" in self.modes) * cnn_ms)
         n_l0 = len(self.outer_scale_conditions())
         l0 = n_l0 * self.runs * it * mvm_ms
         fig5 = len(self.fig5_betas) * len(self.fig5_rms) * self.fig5_wavefronts
@@ -335,14 +336,20 @@ _QUICK_COSTS = {
     "cnn_ms": 1.8,
     "fig5_ms": 0.5,
 }
+# Paper size: training steps as above (AVX-512 Xeon, fp32, one thread); dataset, MVM
+# calibration and the closed loops from the stage times of a paper-size run on a 2-core AMD
+# EPYC Zen 3 VM, avx2 (nlwfs 0.5.2+, 2026-12-22, docs/paper-run/): 80,000 samples in 4 min,
+# calibration 3 s, alpha scan 405,000 MVM iterations in 5 min (1.5 ms per iteration and core,
+# int16-factored), Table 2 180,000 iterations each of MVM, tuned MVM and fp32 CNN+MVM in 10 min
+# (so ~3.8 ms per CNN+MVM iteration and core).
 _PAPER_COSTS = {
-    "dataset_ms": 8.0,
-    "mvm_cal_s": 7.0,
+    "dataset_ms": 6.0,
+    "mvm_cal_s": 3.0,
     "step_ms": 660.0,
     "val_ms": 970.0,
     "train_contention": 1.15,
-    "mvm_ms": 15.0,
-    "cnn_ms": 25.0,
+    "mvm_ms": 1.5,
+    "cnn_ms": 3.8,
     "fig5_ms": 3.0,
 }
 
@@ -2031,7 +2038,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     if (out / "report.md").exists():
         print(f"report: {out / 'report.md'}")
     for claim in (res.findings or {}).get("claims", []):
-        print(f"  [{'PASS' if claim['pass'] else 'FAIL'}] {claim['claim']}")
+        v = claim["pass"]
+        print(f"  [{'n/a' if v is None else 'PASS' if v else 'FAIL'}] {claim['claim']}")
     return 0
 
 
