@@ -85,6 +85,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads for training")
     p.add_argument("--work", default="runs/loop_retrain", help="working folder")
     p.add_argument("--out", default="benchmarks/results")
+    p.add_argument("--tag", default="", help="appended to the result files' names")
     a = p.parse_args()
 
     sets = {}
@@ -193,7 +194,7 @@ def main() -> None:
     stamp = _dt.date.today().isoformat()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"loop_retrain_{a.preset}_{stamp}_{cpu}"
+    stem = out / f"loop_retrain_{a.preset}{'_' + a.tag if a.tag else ''}_{stamp}_{cpu}"
     doc = {
         "nlwfs_version": nlwfs.__version__,
         "machine": f"{cpu_summary()}; {platform.node()}",
