@@ -81,9 +81,13 @@ impl OracleReconstructor {
         let g = Mat::<f64>::from_fn(na, na, |i, j| {
             0.5 * (cols[j][i] as f64 + cols[i][j] as f64) + if i == j { rel * trace } else { 0.0 }
         });
-        let llt = g
-            .llt(Side::Lower)
-            .map_err(|e| Error::value("dm", format!("DM fitting matrix not positive: {e:?}")))?;
+        let llt = g.llt(Side::Lower).map_err(|_| {
+            Error::value(
+                "dm",
+                "the DM fitting matrix F^T W F is not positive definite (influence functions \
+                     degenerate over this pupil)",
+            )
+        })?;
         let inv = llt.inverse();
         let gram_inv = (0..na * na).map(|k| inv[(k / na, k % na)] as f32).collect();
         // F^T W 1, for the piston-free fit.

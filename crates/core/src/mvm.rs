@@ -122,7 +122,7 @@ fn symmetric_eigen(a: MatRef<'_, f64>) -> Result<(Diag<f64>, Mat<f64>)> {
         MemStack::new(&mut MemBuffer::new(req)),
         default(),
     )
-    .map_err(|e| Error::value("a", format!("eigendecomposition of A^T A failed: {e:?}")))?;
+    .map_err(|_| Error::value("a", "the eigendecomposition of A^T A did not converge"))?;
     Ok((s, u))
 }
 
