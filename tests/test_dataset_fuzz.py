@@ -97,3 +97,16 @@ def test_damaged_metadata_is_a_value_error_or_a_good_store(store: Path, tmp_path
             pytest.fail(f"case {case}: {type(e).__name__}: {e}\nmetadata: {text[:2000]}")
         slowest = max(slowest, time.perf_counter() - t0)
     assert outcomes["ValueError"] > CASES // 4 and slowest < 2.0, (outcomes, slowest)
+
+
+@pytest.mark.parametrize("attributes", [None, [], "x", 3])
+def test_root_attributes_that_are_not_an_object(tmp_path, attributes):
+    """Found by the coverage-guided fuzzer (fuzz/python/dataset_meta.py, in CI): a root
+    zarr.json whose "attributes" is null raised AttributeError instead of a ValueError."""
+    path = tmp_path / "d.zarr"
+    D.generate(nlwfs.Config.preset("quick", **TINY), 20, path, chunk_size=16, progress=False)
+    doc = json.loads((path / "zarr.json").read_text())
+    doc["attributes"] = attributes
+    (path / "zarr.json").write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="not an nlwfs dataset"):
+        D.open(path)

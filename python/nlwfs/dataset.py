@@ -342,7 +342,8 @@ def _read_meta(path: Path) -> dict[str, Any] | None:
             doc = json.load(f)
     except (OSError, ValueError):
         return None
-    meta = doc.get("attributes", {}).get(_ATTR) if isinstance(doc, dict) else None
+    attrs = doc.get("attributes") if isinstance(doc, dict) else None
+    meta = attrs.get(_ATTR) if isinstance(attrs, dict) else None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         return None
     return meta
