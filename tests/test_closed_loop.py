@@ -147,8 +147,11 @@ def test_ctrl_c_during_a_native_closed_loop_is_a_keyboard_interrupt(tmp_path, it
 
     cfg = nlwfs.Config.preset("quick", iterations=400)
     nlwfs.Mvm.calibrate(nlwfs.Simulator(cfg), seed=0, n_val=50).save(tmp_path / "m.safetensors")
+    # The child gets Python's own SIGINT handler even where this test runs with SIGINT ignored
+    # (a background job of a non-interactive shell: Python then installs none).
     script = f"""
-import sys, nlwfs
+import signal, sys, nlwfs
+signal.signal(signal.SIGINT, signal.default_int_handler)
 cfg = nlwfs.Config.preset("quick", iterations={iterations})
 mvm = nlwfs.Mvm.load({str(tmp_path / "m.safetensors")!r})
 print("started", flush=True)
