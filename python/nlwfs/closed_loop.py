@@ -108,6 +108,44 @@ def _wrap_callable(fn: Callable[[NDArray[np.float32]], Any]) -> Callable[..., An
     return call
 
 
+def _photons(config: Config, photons: float | None | str) -> float | None:
+    """The per-call photon count: ``"config"`` -> ``config.photons``; None is noiseless."""
+    ph = config.photons if photons == "config" else photons
+    if ph is None:
+        return None
+    ph = float(ph)
+    if not np.isfinite(ph) or ph <= 0 or ph > 1e18:
+        raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
+    return ph
+
+
+def _label(reconstructor: Any, kind: str) -> str:
+    name = getattr(reconstructor, "name", None)
+    return str(name or (reconstructor if isinstance(reconstructor, str) else kind))
+
+
+def _in_batches(
+    runs: int, batch: int, desc: str, progress: bool, call: Callable[[int, int], Any]
+) -> list[Any]:
+    """``call(first, count)`` over runs ``0 .. runs`` in batches of ``batch``, with a bar."""
+    out = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=runs, desc=desc, unit="run", leave=False)
+    try:
+        for r0 in range(0, runs, batch):
+            k = min(batch, runs - r0)
+            out.append(call(r0, k))
+            if bar is not None:
+                bar.update(k)
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
+
+
 def closed_loop(
     config: Config,
     reconstructor: Any,
@@ -136,40 +174,24 @@ def closed_loop(
         raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
     runs = integer("runs", runs, 1, 1_000_000)
     seed = integer("seed", seed)
-    ph = config.photons if photons == "config" else photons
-    if ph is not None:
-        ph = float(ph)
-        if not np.isfinite(ph) or ph <= 0 or ph > 1e18:
-            raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
+    ph = _photons(config, photons)
     # Strehl and RMS traces (float64) in the core, their NumPy copies and the concatenation.
     require(runs * config.iterations * 8 * 2 * 3, f"closed_loop of {runs} x {config.iterations}")
     kind, obj = _native_reconstructor(reconstructor, config)
-    name = getattr(reconstructor, "name", None) or (
-        reconstructor if isinstance(reconstructor, str) else kind
-    )
+    name = _label(reconstructor, kind)
     # Python callables hold the GIL per call: run them one at a time.
     batch = 1 if kind == "python" else max(1, _native.num_threads())
-    strehl, rms, clipped = [], [], []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=runs, desc=f"closed loop ({name})", unit="run", leave=False)
-    try:
-        for r0 in range(0, runs, batch):
-            k = min(batch, runs - r0)
-            s, m, c = _native.closed_loop_runs(config.core_json(), kind, obj, int(seed), r0, k, ph)
-            strehl.append(s)
-            rms.append(m)
-            clipped.append(c)
-            if bar is not None:
-                bar.update(k)
-    finally:
-        if bar is not None:
-            bar.close()
+    parts = _in_batches(
+        runs,
+        batch,
+        f"closed loop ({name})",
+        progress,
+        lambda r0, k: _native.closed_loop_runs(config.core_json(), kind, obj, int(seed), r0, k, ph),
+    )
+    strehl, rms, clipped = (list(x) for x in zip(*parts, strict=True))
     return LoopResult(
         config=config,
-        reconstructor=str(name),
+        reconstructor=name,
         seed=int(seed),
         photons=ph,
         strehl=np.concatenate(strehl),
@@ -260,63 +282,45 @@ def record_closed_loop(
     regularisation = float(regularisation)
     if not 1e-12 <= regularisation <= 1.0:
         raise ValueError(f"`regularisation` must be in [1e-12, 1], got {regularisation!r}")
-    ph = config.photons if photons == "config" else photons
-    if ph is not None:
-        ph = float(ph)
-        if not np.isfinite(ph) or ph <= 0 or ph > 1e18:
-            raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
+    ph = _photons(config, photons)
     kind, obj = _native_reconstructor(reconstructor, config)
     if kind == "python":
         raise ValueError(
             "record_closed_loop needs a native reconstructor (nlwfs.Mvm, nlwfs.Reconstructor or "
             "'oracle'), not a Python callable"
         )
-    name = getattr(reconstructor, "name", None) or (
-        reconstructor if isinstance(reconstructor, str) else kind
-    )
+    name = _label(reconstructor, kind)
     m, iters = config.output_pixels, config.iterations
-    per_run = max(0, -(-(iters - skip) // every)) if skip < iters else 0
-    from .simulator import Simulator
-
-    n_act = Simulator(config).num_actuators
-    # Per batch: the core's records, their NumPy copies; overall: the concatenation.
+    per_run = -(-(iters - skip) // every) if skip < iters else 0
+    # Per batch: the core's records, their NumPy copies; overall: the concatenation (at most
+    # actuators_across^2 actuators, so no Simulator is built just for this estimate).
+    n_act = config.actuators_across**2
     require(
         runs * per_run * (2 * m * m + n_act) * 4 * 3 + runs * iters * 4 * 3,
         f"record_closed_loop of {runs} runs x {per_run} frames",
     )
-    batch = max(1, _native.num_threads())
-    parts: list[tuple[Any, ...]] = []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=runs, desc=f"recording ({name})", unit="run", leave=False)
-    try:
-        for r0 in range(0, runs, batch):
-            k = min(batch, runs - r0)
-            parts.append(
-                _native.closed_loop_record(
-                    config.core_json(),
-                    kind,
-                    obj,
-                    int(seed),
-                    first_run + r0,
-                    k,
-                    skip,
-                    every,
-                    ph,
-                    regularisation,
-                )
-            )
-            if bar is not None:
-                bar.update(k)
-    finally:
-        if bar is not None:
-            bar.close()
+    parts = _in_batches(
+        runs,
+        max(1, _native.num_threads()),
+        f"recording ({name})",
+        progress,
+        lambda r0, k: _native.closed_loop_record(
+            config.core_json(),
+            kind,
+            obj,
+            int(seed),
+            first_run + r0,
+            k,
+            skip,
+            every,
+            ph,
+            regularisation,
+        ),
+    )
     cat = [np.concatenate([p[i] for p in parts]) for i in range(6)]
     return LoopRecording(
         config=config,
-        reconstructor=str(name),
+        reconstructor=name,
         seed=int(seed),
         photons=ph,
         skip=skip,

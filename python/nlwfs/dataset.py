@@ -369,6 +369,19 @@ def _damaged_root(path: Path) -> str | None:
     return None
 
 
+def _existing_store(path: Path) -> dict[str, Any] | None:
+    """The metadata of the nlwfs dataset at ``path`` (which exists and is not empty), or None
+    for one whose root ``zarr.json`` is damaged; anything else is a ``FileExistsError``: it is
+    never written into or deleted."""
+    meta = _read_meta(path)
+    if meta is None and _damaged_root(path) is None:
+        raise FileExistsError(
+            f"{str(path)!r} exists and is not an nlwfs dataset; refusing to write into or delete "
+            "it (choose another path or remove it yourself)"
+        )
+    return meta
+
+
 def _meta_or_raise(path: Path) -> dict[str, Any]:
     if not path.exists():
         raise FileNotFoundError(f"no dataset at {str(path)!r}")
@@ -831,19 +844,11 @@ def _prepare(
         )
     if not path.exists() or (path.is_dir() and not any(path.iterdir())):
         return create(config, n_samples, path, seed, rms_range, chunk_size, highorder)
-    meta = _read_meta(path)
-    if meta is None and overwrite and _damaged_root(path) is not None:
-        shutil.rmtree(path)  # an nlwfs store with a damaged root: replaced, as asked
-        return create(config, n_samples, path, seed, rms_range, chunk_size, highorder)
-    if meta is None:
-        if (why := _damaged_root(path)) is not None:
-            raise ValueError(
-                f"dataset {str(path)!r} is damaged: {why}; nothing can be resumed from it, pass "
-                "overwrite=True (--overwrite) to replace it"
-            )
-        raise FileExistsError(
-            f"{str(path)!r} exists and is not an nlwfs dataset; refusing to write into or delete "
-            "it (choose another path or remove it yourself)"
+    meta = _existing_store(path)
+    if meta is None and not overwrite:
+        raise ValueError(
+            f"dataset {str(path)!r} is damaged: {_damaged_root(path)}; nothing can be resumed "
+            "from it, pass overwrite=True (--overwrite) to replace it"
         )
     if overwrite:
         shutil.rmtree(path)
@@ -1293,11 +1298,7 @@ def _concatenate(
         run=np.concatenate(runs).astype(np.int64),
         step=np.concatenate([r.step for r in parts]),
         residual_rms=np.concatenate([r.residual_rms for r in parts]),
-        strehl=(
-            np.concatenate([r.strehl for r in parts])
-            if _same_len(parts)
-            else np.zeros((0, 0), np.float32)
-        ),
+        strehl=np.zeros((0, 0), np.float32),  # per-run traces: not stored in a dataset
     )
     conditions = [
         {
@@ -1313,10 +1314,6 @@ def _concatenate(
     ]
     part = np.concatenate([np.full(len(r), i, np.int64) for i, r in enumerate(parts)])
     return cat, conditions, part
-
-
-def _same_len(parts: list[Any]) -> bool:
-    return len({r.strehl.shape[1] for r in parts}) == 1
 
 
 def write_recording(
@@ -1443,11 +1440,7 @@ def write_recording(
     }
     p = Path(path)
     if p.exists() and not (p.is_dir() and not any(p.iterdir())):
-        if _read_meta(p) is None and _damaged_root(p) is None:
-            raise FileExistsError(
-                f"{str(p)!r} exists and is not an nlwfs dataset; refusing to write into or "
-                "delete it (choose another path or remove it yourself)"
-            )
+        _existing_store(p)
         if not overwrite:
             raise FileExistsError(
                 f"dataset {str(p)!r} already exists; pass overwrite=True (--overwrite) to "

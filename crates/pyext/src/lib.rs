@@ -852,6 +852,34 @@ impl<'a> NativeLoop<'a> {
     }
 }
 
+/// Runs `work` without the GIL, interruptibly (see [`interruptible`]), on the simulator and
+/// loop runner of `cfg` with a factory of the native loop reconstructor `kind` / `obj` (one per
+/// run), after checking that it was made for this system.
+fn with_native_loop<T: Send>(
+    py: Python<'_>,
+    cfg: &SimConfig,
+    kind: &str,
+    obj: Option<&Py<PyAny>>,
+    photons: Option<f64>,
+    work: impl FnOnce(
+            &nlwfs_core::Simulator,
+            &LoopRunner<'_>,
+            &(dyn Fn() -> nlwfs_core::Result<Box<dyn Reconstructor>> + Sync),
+        ) -> nlwfs_core::Result<T>
+        + Send,
+) -> PyResult<T> {
+    let bound = obj.map(|o| o.bind(py).clone());
+    let native = NativeLoop::from_py(kind, bound.as_ref())?;
+    let native = &native;
+    interruptible(py, |cancel| {
+        let sim = nlwfs_core::Simulator::new(cfg)?;
+        native.check(&sim)?;
+        let runner = LoopRunner::new(&sim, cfg, photons)?.with_cancel(cancel);
+        let oracle = native.oracle(&sim)?;
+        work(&sim, &runner, &|| native.make(oracle.as_ref()))
+    })
+}
+
 type LoopArrays<'py> = (
     Bound<'py, PyArray2<f32>>,
     Bound<'py, PyArray2<f32>>,
@@ -877,15 +905,8 @@ fn closed_loop_runs<'py>(
     let no = cfg.output_pixels;
     let traces = match kind {
         "oracle" | "mvm" | "reconstructor" => {
-            let bound = obj.as_ref().map(|o| o.bind(py).clone());
-            let native = NativeLoop::from_py(kind, bound.as_ref())?;
-            let native = &native;
-            interruptible(py, |cancel| -> nlwfs_core::Result<Vec<LoopTrace>> {
-                let sim = nlwfs_core::Simulator::new(&cfg)?;
-                native.check(&sim)?;
-                let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
-                let oracle = native.oracle(&sim)?;
-                runner.run_many(|| native.make(oracle.as_ref()), seed, first_run, runs)
+            with_native_loop(py, &cfg, kind, obj.as_ref(), photons, |_, runner, make| {
+                runner.run_many(make, seed, first_run, runs)
             })
         }
         "python" => {
@@ -979,26 +1000,18 @@ fn closed_loop_record<'py>(
     if every == 0 {
         return Err(PyValueError::new_err("`every` must be >= 1"));
     }
-    let bound = obj.as_ref().map(|o| o.bind(py).clone());
-    let native = NativeLoop::from_py(kind, bound.as_ref())?;
-    let native = &native;
-    let (recs, map_len, na) = interruptible(py, |cancel| {
-        let sim = nlwfs_core::Simulator::new(&cfg)?;
-        native.check(&sim)?;
-        let runner = LoopRunner::new(&sim, &cfg, photons)?.with_cancel(cancel);
-        let fit = OracleReconstructor::regularised(&sim, regularisation)?;
-        let oracle = native.oracle(&sim)?;
-        let recs = runner.record_many(
-            || native.make(oracle.as_ref()),
-            &fit,
-            seed,
-            first_run,
-            runs,
-            skip,
-            every,
-        )?;
-        Ok((recs, sim.map_len(), sim.num_actuators()))
-    })?;
+    let (recs, map_len, na) = with_native_loop(
+        py,
+        &cfg,
+        kind,
+        obj.as_ref(),
+        photons,
+        |sim, runner, make| {
+            let fit = OracleReconstructor::regularised(sim, regularisation)?;
+            let recs = runner.record_many(make, &fit, seed, first_run, runs, skip, every)?;
+            Ok((recs, sim.map_len(), sim.num_actuators()))
+        },
+    )?;
     py.check_signals()?;
     let total: usize = recs.iter().map(|r| r.steps.len()).sum();
     let iters = cfg.iterations;
