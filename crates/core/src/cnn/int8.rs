@@ -219,6 +219,10 @@ pub(super) struct QConv {
     /// The same as i16 (AVX2 kernels only; empty otherwise).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) w16: Vec<i16>,
+    /// Winograd F(2x2, 3x3) weights (the stride-1 32-channel convs conv2, conv4, conv5 with
+    /// [`Tier::Avx2`] only; empty otherwise), see `int8_wino::winograd_weights`.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub(super) wino: Vec<i16>,
     /// AMX B tiles (conv2..conv5 with [`Tier::Amx`] only; empty otherwise), see
     /// `int8_amx::pack_weights`.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
@@ -333,10 +337,28 @@ fn checked_mult(m: f64) -> Result<f32> {
     }
 }
 
+/// Packs the int8 weights `q[o][(ky * 3 + kx) * cin + i]` of a 3x3 convolution with `cin`
+/// input channels (2 or 32) into the kernel layout `[3 ky][G][32 cout][4]`.
+pub(super) fn pack_conv(q: &[Vec<i8>], cin: usize) -> Vec<i8> {
+    let g = if cin == IN_CHANNELS { G1 } else { G32 };
+    let mut w = vec![0i8; 3 * g * CHANNELS * 4];
+    for (o, qo) in q.iter().enumerate() {
+        for ky in 0..3 {
+            for kx in 0..3 {
+                for i in 0..cin {
+                    let r = kx * cin + i; // byte within the kernel row
+                    let t = (ky * 3 + kx) * cin + i;
+                    w[((ky * g + r / 4) * CHANNELS + o) * 4 + r % 4] = qo[t];
+                }
+            }
+        }
+    }
+    w
+}
+
 /// Quantises conv `l` (0..5) of `model`; `s_in` / `s_out` are its activation scales.
 fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -> Result<QConv> {
     let cin = if l == 0 { IN_CHANNELS } else { CHANNELS };
-    let g = if l == 0 { G1 } else { G32 };
     let src = &model.conv_w[l]; // [ky][kx][cin][32]
     let rows: Vec<Vec<f32>> = (0..CHANNELS)
         .map(|o| {
@@ -346,18 +368,7 @@ fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -
         })
         .collect();
     let (q, sw) = quantise_rows(rows.iter().map(Vec::as_slice));
-    let mut w = vec![0i8; 3 * g * CHANNELS * 4];
-    for o in 0..CHANNELS {
-        for ky in 0..3 {
-            for kx in 0..3 {
-                for i in 0..cin {
-                    let r = kx * cin + i; // byte within the kernel row
-                    let t = (ky * 3 + kx) * cin + i;
-                    w[((ky * g + r / 4) * CHANNELS + o) * 4 + r % 4] = q[o][t];
-                }
-            }
-        }
-    }
+    let w = pack_conv(&q, cin);
     let mut bias = [0i32; CHANNELS];
     let mut mult = [0f32; CHANNELS];
     for o in 0..CHANNELS {
@@ -375,6 +386,14 @@ fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -
         Vec::new()
     };
     #[cfg(target_arch = "x86_64")]
+    let wino = if isa == Tier::Avx2 && matches!(l, 1 | 3 | 4) {
+        super::int8_wino::winograd_weights(&q)
+    } else {
+        Vec::new()
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let wino = Vec::new();
+    #[cfg(target_arch = "x86_64")]
     let wt = if isa == Tier::Amx && l > 0 {
         super::int8_amx::pack_weights(&w, &bias)
     } else {
@@ -385,6 +404,7 @@ fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -
     Ok(QConv {
         w,
         w16,
+        wino,
         wt,
         bias,
         mult,
@@ -687,31 +707,36 @@ impl CnnInt8Forward {
         }
     }
 
-    /// conv3 (`layer` 2), conv4 (3) or conv5 (4) on the AVX2, VNNI or AMX path: in blocks of
-    /// [`CONV_BLOCK_ROWS`] output rows through `runner`, or without one as a single block of
-    /// every row. A block runs on AMX tiles if the ISA has them and the one AMX scratch is free
-    /// (whichever thread takes it first), else with VNNI (AVX2 on the AVX2 path): the same
-    /// bytes either way.
+    /// conv2 (`layer` 1, AVX2 path only), conv3 (2), conv4 (3) or conv5 (4) on the AVX2, VNNI
+    /// or AMX path: in blocks of [`CONV_BLOCK_ROWS`] output rows through `runner`, or without
+    /// one as a single block of every row. A block runs on AMX tiles if the ISA has them and
+    /// the one AMX scratch is free (whichever thread takes it first), else with VNNI (AVX2 on
+    /// the AVX2 path, through Winograd tiles for the stride-1 layers): the same bytes either
+    /// way.
     #[cfg(target_arch = "x86_64")]
     fn conv_shared(&mut self, layer: usize, runner: Option<&dyn BlockRunner>) {
         use super::int8_amx::conv_amx_rows;
+        use super::int8_wino::conv_wino_avx2_rows;
         use super::int8_x86::{conv_avx2_rows, conv_vnni_rows};
         use std::sync::atomic::{AtomicBool, Ordering};
         debug_assert!(matches!(
             self.isa,
             Tier::Avx2 | Tier::Avx512Vnni | Tier::Amx
         ));
+        debug_assert!(layer >= 2 || self.isa == Tier::Avx2);
         let use_avx2 = self.isa == Tier::Avx2;
         let n = self.n;
         let h = feature_size(n);
         let (np, hp, s32) = (n + 2, h + 2, CHANNELS);
-        let (inp, out, row_bytes, step, stride): (&[u8], &mut [u8], usize, usize, usize) =
-            match layer {
-                2 => (&self.b, &mut self.c, np * s32, 2 * s32, 2),
-                3 => (&self.c, &mut self.d, hp * s32, s32, 1),
-                _ => (&self.d, &mut self.c, hp * s32, s32, 1),
-            };
+        // Input, output, input row bytes, window step, stride, output size.
+        let (inp, out, row_bytes, step, stride, ho): (&[u8], &mut [u8], _, _, _, _) = match layer {
+            1 => (&self.a, &mut self.b, np * s32, s32, 1, n),
+            2 => (&self.b, &mut self.c, np * s32, 2 * s32, 2, h),
+            3 => (&self.c, &mut self.d, hp * s32, s32, 1, h),
+            _ => (&self.d, &mut self.c, hp * s32, s32, 1, h),
+        };
         let q = &self.conv[layer];
+        let wino = use_avx2 && stride == 1 && !q.wino.is_empty();
         let out = (SyncPtr(out.as_mut_ptr()), out.len());
         let use_amx = self.isa == Tier::Amx;
         let scratch = (
@@ -731,22 +756,25 @@ impl CnnInt8Forward {
                 // runner returns after all of them); the buffers carry their zero slack.
                 unsafe {
                     let sc = std::slice::from_raw_parts_mut(scratch.0.get(), scratch.1);
-                    conv_amx_rows(inp, row_bytes, step, stride, q, o, h, rows, sc);
+                    conv_amx_rows(inp, row_bytes, step, stride, q, o, ho, rows, sc);
                 }
                 amx_free.store(true, Ordering::Release);
+            } else if wino {
+                // SAFETY: the ISA has AVX2; the rows as above.
+                unsafe { conv_wino_avx2_rows(inp, row_bytes, q, o, ho, rows) };
             } else if use_avx2 {
                 // SAFETY: the ISA has AVX2; the rows as above.
-                unsafe { conv_avx2_rows::<G32>(inp, row_bytes, step, stride, q, o, h, rows) };
+                unsafe { conv_avx2_rows::<G32>(inp, row_bytes, step, stride, q, o, ho, rows) };
             } else {
                 // SAFETY: the ISA has AVX-512 VNNI; the rows as above.
-                unsafe { conv_vnni_rows::<G32>(inp, row_bytes, step, stride, q, o, h, rows) };
+                unsafe { conv_vnni_rows::<G32>(inp, row_bytes, step, stride, q, o, ho, rows) };
             }
         };
         match runner {
-            Some(r) => r.run(h.div_ceil(CONV_BLOCK_ROWS), &|b| {
-                block(b * CONV_BLOCK_ROWS..((b + 1) * CONV_BLOCK_ROWS).min(h))
+            Some(r) => r.run(ho.div_ceil(CONV_BLOCK_ROWS), &|b| {
+                block(b * CONV_BLOCK_ROWS..((b + 1) * CONV_BLOCK_ROWS).min(ho))
             }),
-            None => block(0..h),
+            None => block(0..ho),
         }
     }
 
@@ -782,12 +810,9 @@ impl CnnInt8Forward {
         let n = self.n;
         let h = feature_size(n);
         let np = n + 2;
-        let cc = &self.conv;
         let s2 = IN_CHANNELS;
-        let s32 = CHANNELS;
-        conv::<G1>(&self.x0, np * s2, s2, 1, &cc[0], &mut self.a, n);
-        conv::<G32>(&self.a, np * s32, s32, 1, &cc[1], &mut self.b, n);
-        for layer in 2..5 {
+        conv::<G1>(&self.x0, np * s2, s2, 1, &self.conv[0], &mut self.a, n);
+        for layer in 1..5 {
             self.conv_shared(layer, runner);
         }
         head(
@@ -982,7 +1007,7 @@ pub(super) fn quantise_input(v: f32, s: f32) -> u8 {
 /// Portable 3x3 convolution (padding 1) + requantisation. `inp` is padded channels-last
 /// bytes with rows of `row_bytes`; output pixel `(y, x)` reads, for `ky` in 0..3, the `4 G`
 /// bytes from `(stride y + ky) row_bytes + x step`. `out` is `[ho + 2][ho + 2][32]`.
-fn conv_portable<const G: usize>(
+pub(super) fn conv_portable<const G: usize>(
     inp: &[u8],
     row_bytes: usize,
     step: usize,

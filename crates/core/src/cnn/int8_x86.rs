@@ -228,18 +228,55 @@ pub(super) unsafe fn conv_avx2_rows<const G: usize>(
         q.w16.len() >= 3 * G * CHANNELS * 4,
         "int8 conv i16 weights missing"
     );
-    let ip = inp.as_ptr();
-    let wp = q.w16.as_ptr();
-    let k = Geom {
+    let g = Region {
         row_bytes,
         step,
         stride,
-        out_wp: ho + 2,
+        ho,
+    };
+    // SAFETY: bounds checked above; the rows are ours (caller).
+    unsafe { conv_avx2_region::<G>(inp, &g, q, out, rows, 0..ho) }
+}
+
+/// Addressing of one convolution for [`conv_avx2_region`].
+pub(super) struct Region {
+    /// Bytes per padded input row.
+    pub(super) row_bytes: usize,
+    /// Bytes between the input windows of neighbouring output pixels.
+    pub(super) step: usize,
+    /// Convolution stride.
+    pub(super) stride: usize,
+    /// Output size (`ho x ho`).
+    pub(super) ho: usize,
+}
+
+/// The direct AVX2 kernel of [`conv_avx2_rows`] for the output pixels `rows x cols`.
+///
+/// # Safety
+/// AVX2; the bounds of `check_conv_bounds` hold for `g` and `q` (and `q.w16` is filled);
+/// `out` points to `out.1` writable bytes of which no one else reads or writes the pixels
+/// `rows x cols` during the call; `rows` and `cols` lie within `0..g.ho`.
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn conv_avx2_region<const G: usize>(
+    inp: &[u8],
+    g: &Region,
+    q: &QConv,
+    out: (*mut u8, usize),
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+) {
+    let ip = inp.as_ptr();
+    let wp = q.w16.as_ptr();
+    let k = Geom {
+        row_bytes: g.row_bytes,
+        step: g.step,
+        stride: g.stride,
+        out_wp: g.ho + 2,
     };
     let zero = _mm256_setzero_ps();
     let top = _mm256_set1_ps(255.0);
     for y in rows {
-        for x in 0..ho {
+        for x in cols.clone() {
             let mut acc = [_mm256_setzero_si256(); 8];
             for ky in 0..3 {
                 // SAFETY: in bounds (`check_conv_bounds`; w16 has the length of w).
@@ -281,7 +318,7 @@ pub(super) unsafe fn conv_avx2_rows<const G: usize>(
                 }
             }
             let o = ((y + 1) * k.out_wp + x + 1) * CHANNELS;
-            // SAFETY: `o + CHANNELS <= out.1` (`check_conv_bounds`); row `y` is ours.
+            // SAFETY: `o + CHANNELS <= out.1` (`check_conv_bounds`); pixel `(y, x)` is ours.
             let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(o), CHANNELS) };
             for (d, &r) in dst.iter_mut().zip(&res) {
                 *d = r as u8;
