@@ -273,8 +273,6 @@ pub(super) unsafe fn conv_avx2_region<const G: usize>(
         stride: g.stride,
         out_wp: g.ho + 2,
     };
-    let zero = _mm256_setzero_ps();
-    let top = _mm256_set1_ps(255.0);
     for y in rows {
         for x in cols.clone() {
             let mut acc = [_mm256_setzero_si256(); 8];
@@ -295,36 +293,50 @@ pub(super) unsafe fn conv_avx2_region<const G: usize>(
                 }
             }
             // acc[c] lane pairs (2i, 2i + 1) are the two halves of output channel 4c + i.
-            let mut res = [0i32; CHANNELS];
-            for c2 in 0..4 {
+            let sums = [0, 1, 2, 3].map(|c2| {
                 let hsum = _mm256_hadd_epi32(acc[2 * c2], acc[2 * c2 + 1]);
                 let v = _mm256_permute4x64_epi64::<0b11_01_10_00>(hsum);
-                // SAFETY: bias, mult and res have 32 entries; 8 c2 + 8 <= 32.
-                unsafe {
-                    let v = _mm256_add_epi32(
-                        v,
-                        _mm256_loadu_si256(q.bias.as_ptr().add(8 * c2) as *const _),
-                    );
-                    let f = _mm256_mul_ps(
-                        _mm256_cvtepi32_ps(v),
-                        _mm256_loadu_ps(q.mult.as_ptr().add(8 * c2)),
-                    );
-                    let f = _mm256_min_ps(_mm256_max_ps(f, zero), top);
-                    let f = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(f);
-                    _mm256_storeu_si256(
-                        res.as_mut_ptr().add(8 * c2) as *mut _,
-                        _mm256_cvttps_epi32(f),
-                    );
-                }
-            }
+                // SAFETY: bias has 32 entries; 8 c2 + 8 <= 32.
+                _mm256_add_epi32(v, unsafe {
+                    _mm256_loadu_si256(q.bias.as_ptr().add(8 * c2) as *const _)
+                })
+            });
             let o = ((y + 1) * k.out_wp + x + 1) * CHANNELS;
             // SAFETY: `o + CHANNELS <= out.1` (`check_conv_bounds`); pixel `(y, x)` is ours.
-            let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add(o), CHANNELS) };
-            for (d, &r) in dst.iter_mut().zip(&res) {
-                *d = r as u8;
-            }
+            unsafe { store_requant(out.0.add(o), sums, &q.mult) };
         }
     }
+}
+
+/// Requantises the 32 int32 sums `acc` (channels `8 i .. 8 i + 8` in `acc[i]`, bias included)
+/// with the multipliers `mult` and stores the 32 bytes at `dst`: `cvtdq2ps`, one `mulps`,
+/// clamp to [0, 255], round half to even (the portable `requant`), then two saturating packs
+/// (no-ops on [0, 255]) and one lane permutation into channel order.
+///
+/// # Safety
+/// AVX2; `dst` points to 32 writable bytes.
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(super) unsafe fn store_requant(dst: *mut u8, acc: [__m256i; 4], mult: &[f32; CHANNELS]) {
+    let zero = _mm256_setzero_ps();
+    let top = _mm256_set1_ps(255.0);
+    let r = [0, 1, 2, 3].map(|i| {
+        // SAFETY: 8 i + 8 <= 32.
+        let m = unsafe { _mm256_loadu_ps(mult.as_ptr().add(8 * i)) };
+        let f = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[i]), m);
+        let f = _mm256_min_ps(_mm256_max_ps(f, zero), top);
+        _mm256_cvttps_epi32(_mm256_round_ps::<
+            { _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC },
+        >(f))
+    });
+    // Per 128-bit lane: dwords r0[0..4] r1[0..4] r2[0..4] r3[0..4] | r0[4..8] ... r3[4..8].
+    let b = _mm256_packus_epi16(
+        _mm256_packus_epi32(r[0], r[1]),
+        _mm256_packus_epi32(r[2], r[3]),
+    );
+    let b = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7));
+    // SAFETY: caller.
+    unsafe { _mm256_storeu_si256(dst as *mut _, b) };
 }
 
 /// fc accumulators `acc[m] = sum_j w[m, j] x[j]` (wrapping int32), VNNI; `w` is `[M][kp]`,
