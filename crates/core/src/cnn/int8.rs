@@ -219,10 +219,14 @@ pub(super) struct QConv {
     /// The same as i16 (AVX2 kernels only; empty otherwise).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) w16: Vec<i16>,
-    /// Winograd F(2x2, 3x3) weights (the stride-1 32-channel convs conv2, conv4, conv5 with
+    /// Winograd F(4x4, 3x3) weights (the stride-1 32-channel convs conv2, conv4, conv5 with
     /// [`Tier::Avx2`] only; empty otherwise), see `int8_wino::winograd_weights`.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) wino: Vec<i16>,
+    /// conv1's weights as `[9 taps][32 cout][2 cin]` int16 (conv1 with [`Tier::Avx2`] only;
+    /// empty otherwise), for `int8_x86::conv1_avx2`.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub(super) pairs: Vec<i16>,
     /// AMX B tiles (conv2..conv5 with [`Tier::Amx`] only; empty otherwise), see
     /// `int8_amx::pack_weights`.
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
@@ -393,6 +397,16 @@ fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -
     };
     #[cfg(not(target_arch = "x86_64"))]
     let wino = Vec::new();
+    let pairs = if isa == Tier::Avx2 && l == 0 {
+        (0..9 * CHANNELS * IN_CHANNELS)
+            .map(|i| {
+                let (tap, o, c) = (i / (CHANNELS * 2), (i / 2) % CHANNELS, i % 2);
+                i16::from(q[o][tap * IN_CHANNELS + c])
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     #[cfg(target_arch = "x86_64")]
     let wt = if isa == Tier::Amx && l > 0 {
         super::int8_amx::pack_weights(&w, &bias)
@@ -405,6 +419,7 @@ fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -
         w,
         w16,
         wino,
+        pairs,
         wt,
         bias,
         mult,
@@ -806,12 +821,9 @@ impl CnnInt8Forward {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn layers_avx2(&mut self, runner: Option<&dyn BlockRunner>) {
-        use super::int8_x86::conv_avx2 as conv;
         let n = self.n;
         let h = feature_size(n);
-        let np = n + 2;
-        let s2 = IN_CHANNELS;
-        conv::<G1>(&self.x0, np * s2, s2, 1, &self.conv[0], &mut self.a, n);
+        super::int8_x86::conv1_avx2(&self.x0, &self.conv[0], &mut self.a, n);
         for layer in 1..5 {
             self.conv_shared(layer, runner);
         }

@@ -433,6 +433,7 @@ mod tests {
             w16: w.iter().map(|&v| i16::from(v)).collect(),
             w,
             wino: winograd_weights(q),
+            pairs: Vec::new(),
             wt: Vec::new(),
             bias,
             mult,

@@ -177,35 +177,9 @@ unsafe fn block_vnni<const P: usize, const G: usize>(
     }
 }
 
-/// AVX2 3x3 convolution + requantisation (see `conv_portable` for the arguments); uses the
-/// i16 weights `q.w16`.
-#[target_feature(enable = "avx2")]
-pub(super) fn conv_avx2<const G: usize>(
-    inp: &[u8],
-    row_bytes: usize,
-    step: usize,
-    stride: usize,
-    q: &QConv,
-    out: &mut [u8],
-    ho: usize,
-) {
-    // SAFETY: `out` is borrowed mutably for the call; all rows.
-    unsafe {
-        conv_avx2_rows::<G>(
-            inp,
-            row_bytes,
-            step,
-            stride,
-            q,
-            (out.as_mut_ptr(), out.len()),
-            ho,
-            0..ho,
-        )
-    }
-}
-
-/// [`conv_avx2`] for the output rows `rows` only, into the output buffer `out` (pointer and
-/// length), of which it writes only those rows' pixels.
+/// AVX2 3x3 convolution + requantisation (see `conv_portable` for the arguments; uses the
+/// i16 weights `q.w16`) of the output rows `rows` only, into the output buffer `out`
+/// (pointer and length), of which it writes only those rows' pixels.
 ///
 /// # Safety
 /// `out` points to `out.1` writable bytes that no one else reads or writes in the rows `rows`
@@ -236,6 +210,80 @@ pub(super) unsafe fn conv_avx2_rows<const G: usize>(
     };
     // SAFETY: bounds checked above; the rows are ours (caller).
     unsafe { conv_avx2_region::<G>(inp, &g, q, out, rows, 0..ho) }
+}
+
+/// AVX2 conv1 (2 -> 32 channels, 3x3, stride 1) + requantisation from the padded input bytes
+/// `x0` (`[n + 2][n + 2][2]`) into `out`: per tap, one broadcast pair of input channels (as
+/// int16) and four `vpmaddwd` with the tap's weights `q.pairs` (`[9][32 cout][2]` int16), two
+/// output pixels per block; the same int32 sums and requantisation as `conv_portable`.
+#[target_feature(enable = "avx2")]
+pub(super) fn conv1_avx2(x0: &[u8], q: &QConv, out: &mut [u8], n: usize) {
+    use super::{IN_CHANNELS, MAX_N};
+    assert!((1..=MAX_N).contains(&n));
+    let np = n + 2;
+    let row = np * IN_CHANNELS;
+    assert!(np * row <= x0.len(), "int8 conv1 input buffer too small");
+    assert!(
+        ((n + 1) * np + 1) * CHANNELS <= out.len(),
+        "int8 conv1 output buffer too small"
+    );
+    assert_eq!(
+        q.pairs.len(),
+        9 * CHANNELS * 2,
+        "int8 conv1 pair weights missing"
+    );
+    // The three input rows of one output row, widened to int16.
+    let mut rows = [0i16; 3 * (MAX_N + 2) * IN_CHANNELS];
+    let wp = q.pairs.as_ptr();
+    for y in 0..n {
+        for r in 0..3 {
+            let src = &x0[(y + r) * row..(y + r + 1) * row];
+            for (d, &s) in rows[r * row..(r + 1) * row].iter_mut().zip(src) {
+                *d = i16::from(s);
+            }
+        }
+        let block = |x: usize, px: usize, out: &mut [u8]| {
+            let mut acc = [[_mm256_setzero_si256(); 4]; 2];
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    // SAFETY: tap ky * 3 + kx < 9 of the 9 * 64 weights.
+                    let w = unsafe {
+                        let t = wp.add((ky * 3 + kx) * CHANNELS * 2);
+                        [0, 1, 2, 3].map(|j| _mm256_loadu_si256(t.add(16 * j) as *const _))
+                    };
+                    for (p, ap) in acc.iter_mut().enumerate().take(px) {
+                        // Input pixel (y + ky, x + p + kx): its two channels, one int32.
+                        let i = ky * row + (x + p + kx) * IN_CHANNELS;
+                        // SAFETY: x + p + kx <= n + 1 < np, so i + 2 <= 3 row.
+                        let pair = unsafe { (rows.as_ptr().add(i) as *const i32).read_unaligned() };
+                        let b = _mm256_set1_epi32(pair);
+                        for (a, &wj) in ap.iter_mut().zip(&w) {
+                            *a = _mm256_add_epi32(*a, _mm256_madd_epi16(b, wj));
+                        }
+                    }
+                }
+            }
+            for (p, ap) in acc.iter().enumerate().take(px) {
+                // SAFETY: bias has 32 entries.
+                let a = [0, 1, 2, 3].map(|j| {
+                    _mm256_add_epi32(ap[j], unsafe {
+                        _mm256_loadu_si256(q.bias.as_ptr().add(8 * j) as *const _)
+                    })
+                });
+                let o = ((y + 1) * np + x + p + 1) * CHANNELS;
+                // SAFETY: o + 32 <= out.len() (asserted for the last pixel).
+                unsafe { store_requant(out.as_mut_ptr().add(o), a, &q.mult) };
+            }
+        };
+        let mut x = 0;
+        while x + 2 <= n {
+            block(x, 2, out);
+            x += 2;
+        }
+        if x < n {
+            block(x, 1, out);
+        }
+    }
 }
 
 /// Addressing of one convolution for [`conv_avx2_region`].
