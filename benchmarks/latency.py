@@ -414,10 +414,12 @@ def run_rounds(
     log: Callable[[str], None],
     budget_s: float | None = None,
     seed: int = 0,
+    settle_s: float = 0.0,
 ) -> tuple[float, int, int]:
     """``calls`` timed calls per contender, in rounds of ``block`` calls each (shuffled order
-    per round, ``warmup`` untimed calls at the start of every block); stops after the round
-    that passes ``budget_s`` seconds. Returns (seconds, rounds run, rounds planned)."""
+    per round, ``warmup`` untimed calls at the start of every block, ``settle_s`` seconds of
+    sleep before each block); stops after the round that passes ``budget_s`` seconds.
+    Returns (seconds, rounds run, rounds planned)."""
     rng = random.Random(seed)
     # Global warm-up: allocations, lazy initialisation, oneDNN primitive caches.
     for c in contenders:
@@ -437,6 +439,10 @@ def run_rounds(
             rng.shuffle(order)
             k = min(block, calls - r * block)
             for c in order:
+                # Let the thread pools of the previous contender go idle first: OpenBLAS and
+                # OpenMP workers spin for a while after a call (OpenBLAS ~0.1 s), and on a
+                # 2-core machine they take the core of the next contender's second thread.
+                time.sleep(settle_s)
                 c.setup()
                 for _ in range(warmup):
                     c.fn(frame % pool)
@@ -547,6 +553,13 @@ def main(argv: list[str] | None = None) -> int:
         "--budget-s", type=float, help="stop after the round that passes this many seconds"
     )
     ap.add_argument("--pool", type=int, default=64, help="distinct frames cycled through")
+    ap.add_argument(
+        "--settle",
+        type=float,
+        default=0.3,
+        help="seconds of sleep before each block, so that the previous contender's spinning "
+        "thread pools (OpenBLAS, OpenMP, ONNX Runtime) are idle (default 0.3)",
+    )
     ap.add_argument("--calib-frames", type=int, default=256, help="ORT int8 calibration frames")
     ap.add_argument("--no-int8-ort", action="store_true", help="skip ONNX Runtime int8")
     ap.add_argument(
@@ -561,7 +574,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.quick_check:
         args.preset = args.preset or "quick"
-        args.calls, args.block, args.warmup = 40, 20, 2
+        args.calls, args.block, args.warmup, args.settle = 40, 20, 2, 0.0
         args.budget_s = 15.0 if args.budget_s is None else args.budget_s
         args.pool, args.calib_frames = 16, 16
     if (args.model is None) == (args.preset is None):
@@ -706,7 +719,14 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
         f"{len(frames)} frames cycled)"
     )
     timing_s, rounds_run, rounds_planned = run_rounds(
-        contenders, len(frames), args.calls, args.block, args.warmup, log, args.budget_s
+        contenders,
+        len(frames),
+        args.calls,
+        args.block,
+        args.warmup,
+        log,
+        args.budget_s,
+        settle_s=args.settle,
     )
     if rounds_run < rounds_planned:
         notes.append(
@@ -830,6 +850,7 @@ def _run(args, workdir: Path, log, t_all, torch, load_exported, FoldedCNN) -> in
             "budget_s": args.budget_s,
             "rounds": [rounds_run, rounds_planned],
             "block": args.block,
+            "settle_s": args.settle,
             "warmup_per_block": args.warmup,
             "frame_pool": len(frames),
             "frames": "sim.measure_batch, coefficients N(0, 0.3^2) rad, 1e6 photons, seed 11",

@@ -867,6 +867,8 @@ mod int8_amx;
 #[cfg(target_arch = "x86_64")]
 mod int8_wino;
 #[cfg(target_arch = "x86_64")]
+mod int8_wino_s2;
+#[cfg(target_arch = "x86_64")]
 mod int8_x86;
 pub use int8::{
     calibration_clips, calibration_json, random_int8_test_input, random_model_bytes_calibrated,

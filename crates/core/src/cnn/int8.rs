@@ -219,8 +219,10 @@ pub(super) struct QConv {
     /// The same as i16 (AVX2 kernels only; empty otherwise).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) w16: Vec<i16>,
-    /// Winograd F(4x4, 3x3) weights (the stride-1 32-channel convs conv2, conv4, conv5 with
-    /// [`Tier::Avx2`] only; empty otherwise), see `int8_wino::winograd_weights`.
+    /// Transformed weights of the fast algorithms, with [`Tier::Avx2`] only (empty otherwise):
+    /// Winograd F(4x4, 3x3) for the stride-1 conv2, conv4, conv5
+    /// (`int8_wino::winograd_weights`), the stride-2 tiles for conv3
+    /// (`int8_wino_s2::stride2_weights`).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) wino: Vec<i16>,
     /// conv1's weights as `[9 taps][32 cout][2 cin]` int16 (conv1 with [`Tier::Avx2`] only;
@@ -390,10 +392,10 @@ fn quantise_conv(model: &CnnModel, l: usize, s_in: f64, s_out: f64, isa: Tier) -
         Vec::new()
     };
     #[cfg(target_arch = "x86_64")]
-    let wino = if isa == Tier::Avx2 && matches!(l, 1 | 3 | 4) {
-        super::int8_wino::winograd_weights(&q)
-    } else {
-        Vec::new()
+    let wino = match (isa, l) {
+        (Tier::Avx2, 1 | 3 | 4) => super::int8_wino::winograd_weights(&q),
+        (Tier::Avx2, 2) => super::int8_wino_s2::stride2_weights(&q),
+        _ => Vec::new(),
     };
     #[cfg(not(target_arch = "x86_64"))]
     let wino = Vec::new();
@@ -726,12 +728,13 @@ impl CnnInt8Forward {
     /// or AMX path: in blocks of [`CONV_BLOCK_ROWS`] output rows through `runner`, or without
     /// one as a single block of every row. A block runs on AMX tiles if the ISA has them and
     /// the one AMX scratch is free (whichever thread takes it first), else with VNNI (AVX2 on
-    /// the AVX2 path, through Winograd tiles for the stride-1 layers): the same bytes either
-    /// way.
+    /// the AVX2 path, through the tiles of `int8_wino` / `int8_wino_s2`): the same bytes
+    /// either way.
     #[cfg(target_arch = "x86_64")]
     fn conv_shared(&mut self, layer: usize, runner: Option<&dyn BlockRunner>) {
         use super::int8_amx::conv_amx_rows;
         use super::int8_wino::conv_wino_avx2_rows;
+        use super::int8_wino_s2::conv_s2_avx2_rows;
         use super::int8_x86::{conv_avx2_rows, conv_vnni_rows};
         use std::sync::atomic::{AtomicBool, Ordering};
         debug_assert!(matches!(
@@ -751,7 +754,7 @@ impl CnnInt8Forward {
             _ => (&self.d, &mut self.c, hp * s32, s32, 1, h),
         };
         let q = &self.conv[layer];
-        let wino = use_avx2 && stride == 1 && !q.wino.is_empty();
+        let fast = use_avx2 && !q.wino.is_empty();
         let out = (SyncPtr(out.as_mut_ptr()), out.len());
         let use_amx = self.isa == Tier::Amx;
         let scratch = (
@@ -774,9 +777,12 @@ impl CnnInt8Forward {
                     conv_amx_rows(inp, row_bytes, step, stride, q, o, ho, rows, sc);
                 }
                 amx_free.store(true, Ordering::Release);
-            } else if wino {
+            } else if fast && stride == 1 {
                 // SAFETY: the ISA has AVX2; the rows as above.
                 unsafe { conv_wino_avx2_rows(inp, row_bytes, q, o, ho, rows) };
+            } else if fast {
+                // SAFETY: as above.
+                unsafe { conv_s2_avx2_rows(inp, row_bytes, q, o, ho, rows) };
             } else if use_avx2 {
                 // SAFETY: the ISA has AVX2; the rows as above.
                 unsafe { conv_avx2_rows::<G32>(inp, row_bytes, step, stride, q, o, ho, rows) };

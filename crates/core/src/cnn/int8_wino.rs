@@ -253,16 +253,21 @@ unsafe fn input_transform(p: *const u8, row_bytes: usize, v: *mut i16) {
 }
 
 /// One position of the multiply stage for `R` tiles: `m[t][o] = sum_c u[c][o] v[t][c]` (32
-/// output channels, wrapping int32), the tiles `POS * 32` int16 (resp. int32) apart. Each
+/// output channels, wrapping int32), the tiles `P * 32` int16 (resp. int32) apart (`P`: the
+/// positions per tile). Each
 /// broadcast channel pair meets all 32 output channels (4 vectors): per `vpmaddwd` one
 /// `vpaddd` and 1 / 4 broadcast.
 ///
 /// # Safety
 /// AVX2; `u` points to one position's `16 * 32 * 2` weights, `v` to `R` tiles' 32 int16 and
-/// `m` to `R` tiles' 32 writable int32 (tile stride `POS * 32`).
+/// `m` to `R` tiles' 32 writable int32 (tile stride `P * 32`).
 #[target_feature(enable = "avx2")]
 #[inline]
-unsafe fn gemm_pos<const R: usize>(u: *const i16, v: *const i16, m: *mut i32) {
+pub(super) unsafe fn gemm_pos<const R: usize, const P: usize>(
+    u: *const i16,
+    v: *const i16,
+    m: *mut i32,
+) {
     let mut acc = [[_mm256_setzero_si256(); 4]; R];
     for k in 0..PAIRS {
         // SAFETY: caller.
@@ -272,8 +277,7 @@ unsafe fn gemm_pos<const R: usize>(u: *const i16, v: *const i16, m: *mut i32) {
         };
         for (t, at) in acc.iter_mut().enumerate() {
             // SAFETY: pair k of tile t (caller).
-            let pair =
-                unsafe { (v.add(t * POS * CHANNELS + 2 * k) as *const i32).read_unaligned() };
+            let pair = unsafe { (v.add(t * P * CHANNELS + 2 * k) as *const i32).read_unaligned() };
             let b = _mm256_set1_epi32(pair);
             for (a, &wj) in at.iter_mut().zip(&w) {
                 *a = _mm256_add_epi32(*a, _mm256_madd_epi16(b, wj));
@@ -283,7 +287,7 @@ unsafe fn gemm_pos<const R: usize>(u: *const i16, v: *const i16, m: *mut i32) {
     for (t, at) in acc.iter().enumerate() {
         for (j, &a) in at.iter().enumerate() {
             // SAFETY: caller.
-            unsafe { _mm256_storeu_si256(m.add(t * POS * CHANNELS + 8 * j) as *mut _, a) };
+            unsafe { _mm256_storeu_si256(m.add(t * P * CHANNELS + 8 * j) as *mut _, a) };
         }
     }
 }
@@ -369,9 +373,9 @@ pub(super) unsafe fn tile_sums<const N: usize>(
                     mptr.add((t * POS + pos) * CHANNELS),
                 );
                 if N - t >= T {
-                    gemm_pos::<T>(up, vt, mt);
+                    gemm_pos::<T, POS>(up, vt, mt);
                 } else {
-                    gemm_pos::<1>(up, vt, mt);
+                    gemm_pos::<1, POS>(up, vt, mt);
                 }
                 t += T.min(N - t);
             }
