@@ -14,7 +14,10 @@
 //! FMA), AVX2+FMA and AVX-512 intrinsics (`cnn/x86.rs`: blocks of 2 resp. 8 output pixels
 //! with their 32-channel accumulators in registers). They agree within float rounding.
 //! [`CnnInt8Forward`] (`cnn/int8.rs`) is the int8 path (u8/s8 products, int32 sums), with
-//! bit-identical portable, AVX2, AVX-512 VNNI and AMX kernels ([`Tier`]).
+//! bit-identical portable, AVX2, AVX-512 VNNI and AMX kernels ([`Tier`]); on AVX2 the 3x3
+//! convolutions run exact integer fast algorithms (Winograd F(4x4, 3x3) for stride 1,
+//! `cnn/int8_wino.rs`; F(2, 2)-based tiles for the stride-2 conv3, `cnn/int8_wino_s2.rs`),
+//! which give the direct convolution's int32 sums, hence the same bytes.
 
 use std::collections::HashMap;
 use std::path::Path;

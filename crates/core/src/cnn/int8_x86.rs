@@ -5,7 +5,9 @@
 //! lane, non-saturating), blocks of 8 output pixels = 16 zmm accumulators, the two weight
 //! vectors of a group loaded once per block. AVX2 (no VNNI): bytes widened to 16 bit and
 //! `vpmaddwd` (exact: 255 * 127 * 2 fits int16 products summed in int32; `vpmaddubsw` would
-//! saturate), lanes holding pairs of partial sums that one `vphaddd` per pixel combines.
+//! saturate), lanes holding pairs of partial sums that one `vphaddd` per pixel combines (this
+//! direct kernel serves the rows and columns that the fast algorithms of `int8_wino.rs` and
+//! `int8_wino_s2.rs` leave; conv1 has its own kernel, one broadcast channel pair per tap).
 //! Requantisation: `cvtdq2ps`, one `mulps`, clamp to [0, 255], round half to even; the same
 //! f32 operations as the portable `requant`, so every ISA gives the same bytes.
 
