@@ -43,12 +43,9 @@ Writes a JSON file of all numbers (``--out``, default
 from __future__ import annotations
 
 import argparse
-import ctypes
 import gc
-import glob
 import json
 import os
-import platform
 import random
 import shutil
 import sys
@@ -60,6 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import _common  # benchmarks/_common.py, beside this file
 import nlwfs
 import numpy as np
 from nlwfs.cpu import cpu_summary
@@ -71,77 +69,17 @@ THREADS = (1, 2)
 # ----------------------------------------------------------------------------- machine
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def machine_info() -> dict[str, Any]:
     import onnxruntime as ort
     import torch
 
-    try:
-        load = list(os.getloadavg())
-    except OSError:
-        load = None
-    try:
-        affinity = len(os.sched_getaffinity(0))
-    except AttributeError:
-        affinity = None
-    cpu = nlwfs.cpu_features()
-    return {
-        "cpu_model": cpu_model(),
-        "cpu_features": cpu,
-        "kernel_tier": cpu["tier"],
-        "cpus": os.cpu_count(),
-        "cpus_usable": affinity,
-        "load_average_start": load,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "versions": {
-            "nlwfs": nlwfs.__version__,
-            "numpy": np.__version__,
-            "torch": torch.__version__,
-            "onnxruntime": ort.__version__,
-        },
-        "torch_mkldnn": bool(torch.backends.mkldnn.is_available()),
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %z"),
-    }
+    info = _common.machine_info({"torch": torch.__version__, "onnxruntime": ort.__version__})
+    info["torch_mkldnn"] = bool(torch.backends.mkldnn.is_available())
+    return info
 
 
-class BlasThreads:
-    """Sets numpy's OpenBLAS thread count at run time (numpy wheels bundle scipy-openblas)."""
-
-    def __init__(self) -> None:
-        self._set: Callable[[int], None] | None = None
-        self.note = "numpy BLAS threads not controllable (default pool)"
-        libdir = Path(np.__file__).resolve().parent.parent / "numpy.libs"
-        for lib in sorted(glob.glob(str(libdir / "libscipy_openblas*.so*"))):
-            try:
-                h = ctypes.CDLL(lib)
-            except OSError:
-                continue
-            for sym in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads"):
-                fn = getattr(h, sym, None)
-                if fn is not None:
-                    fn.argtypes = [ctypes.c_int]
-                    self._set = fn
-                    self.note = f"{os.path.basename(lib)}:{sym}"
-                    return
-
-    @property
-    def ok(self) -> bool:
-        return self._set is not None
-
-    def __call__(self, n: int) -> None:
-        if self._set is not None:
-            self._set(int(n))
+BlasThreads = _common.BlasThreads
+cpu_model = _common.cpu_model
 
 
 # ----------------------------------------------------------------------------- model

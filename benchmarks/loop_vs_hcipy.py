@@ -80,9 +80,9 @@ from typing import Any  # noqa: E402
 import nlwfs  # noqa: E402
 import numpy as np  # noqa: E402
 
-# Beside this file: latency.py (the machine's description) and vs_hcipy.py (the paper's g-ODWFS
+# Beside this file: _common.py (the machine's description) and vs_hcipy.py (the paper's g-ODWFS
 # from hcipy propagators).
-from latency import cpu_model  # noqa: E402
+from _common import cpu_model  # noqa: E402
 from nlwfs.cpu import cpu_summary  # noqa: E402
 from vs_hcipy import HcipyODWFS  # noqa: E402
 

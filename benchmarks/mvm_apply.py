@@ -39,9 +39,7 @@ import argparse
 import gc
 import json
 import os
-import platform
 import random
-import subprocess
 import sys
 import tempfile
 import time
@@ -50,9 +48,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import _common  # benchmarks/_common.py, beside this file
 import nlwfs
 import numpy as np
-from latency import BlasThreads as _OpenBlasSetter  # benchmarks/latency.py, beside this file
 from nlwfs.cpu import cpu_summary
 
 HERE = Path(__file__).resolve().parent
@@ -66,82 +64,16 @@ PERCENTILES = (1, 5, 10, 25, 50, 75, 90, 95, 99, 99.9)
 # ----------------------------------------------------------------------------- machine
 
 
-def lscpu() -> dict[str, str]:
-    try:
-        out = subprocess.run(
-            ["lscpu"], capture_output=True, text=True, timeout=10, check=False
-        ).stdout
-    except (OSError, subprocess.SubprocessError):
-        return {}
-    info = {}
-    for line in out.splitlines():
-        if ":" in line:
-            k, v = line.split(":", 1)
-            info[k.strip()] = v.strip()
-    return info
-
-
-def loadavg() -> list[float] | None:
-    try:
-        return [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        return None
-
-
 def machine_info() -> dict[str, Any]:
     import torch
 
-    ls = lscpu()
-    try:
-        affinity = len(os.sched_getaffinity(0))
-    except AttributeError:
-        affinity = None
-    cpu = nlwfs.cpu_features()
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu_model": ls.get("Model name") or platform.processor() or platform.machine(),
-        "cpu_features": cpu,
-        "kernel_tier": cpu["tier"],
-        "cpus": os.cpu_count(),
-        "cpus_usable": affinity,
-        "caches": {k: ls[k] for k in ("L1d cache", "L2 cache", "L3 cache") if k in ls},
-        "hypervisor": ls.get("Hypervisor vendor"),
-        "load_average_start": loadavg(),
-        "versions": {
-            "nlwfs": nlwfs.__version__,
-            "numpy": np.__version__,
-            "torch": torch.__version__,
-        },
-        "torch_parallel_info": torch.__config__.parallel_info(),
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %z"),
-    }
+    info = _common.machine_info({"torch": torch.__version__})
+    info["torch_parallel_info"] = torch.__config__.parallel_info()
+    return info
 
 
-class BlasThreads(_OpenBlasSetter):
-    """Sets numpy's BLAS thread count at run time: threadpoolctl when installed, else
-    ``latency.py``'s setter (the OpenBLAS library bundled with the numpy wheel, via ctypes)."""
-
-    def __init__(self) -> None:
-        try:
-            from threadpoolctl import ThreadpoolController
-
-            ctl = ThreadpoolController()
-            blas = ctl.select(user_api="blas")
-            if blas.lib_controllers:
-
-                def set_tp(n: int, blas=blas) -> None:
-                    for lc in blas.lib_controllers:
-                        lc.set_num_threads(n)
-
-                self._set = set_tp
-                self.note = "threadpoolctl: " + ", ".join(
-                    f"{lc.internal_api} {lc.filepath}" for lc in blas.lib_controllers
-                )
-                return
-        except ImportError:
-            pass
-        super().__init__()
+BlasThreads = _common.BlasThreads
+loadavg = _common.loadavg
 
 
 # ----------------------------------------------------------------------------- bandwidth

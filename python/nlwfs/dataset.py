@@ -95,6 +95,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._io import atomic_write_bytes, fsync_path, fsync_tree
 from .config import Config
 
 __all__ = [
@@ -465,25 +466,6 @@ def _num_actuators(config: Config) -> int:
     return Simulator(config).num_actuators
 
 
-def _fsync_path(p: Path) -> None:
-    fd = os.open(p, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_tree(root: Path) -> None:
-    """fsync every file and directory under ``root`` (a file or a directory), then ``root``."""
-    if root.is_dir():
-        for dirpath, _dirs, files in os.walk(root, topdown=False):
-            for name in files:
-                _fsync_path(Path(dirpath) / name)
-            _fsync_path(Path(dirpath))
-    elif root.exists():
-        _fsync_path(root)
-
-
 def create(
     config: Config,
     n_samples: int,
@@ -628,9 +610,9 @@ def _create(
             fill_value=0,
             chunk_key_encoding=key_enc,
         )
-        _fsync_tree(tmp)
+        fsync_tree(tmp)
         os.replace(tmp, path)  # also replaces an empty directory
-        _fsync_path(path.parent)
+        fsync_path(path.parent)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -770,7 +752,7 @@ def generate_chunk(path: str | os.PathLike[str], chunk_index: int, force: bool =
             return 0
         # Redo it (forced, or a chunk file is missing): no marker while the files change.
         marker.unlink(missing_ok=True)
-        _fsync_path(marker.parent)
+        fsync_path(marker.parent)
     if meta.get("source") is not None:
         raise ValueError(
             f"dataset {str(p)!r} holds recorded samples ({meta['source'].get('kind')!r}); chunk "
@@ -806,22 +788,13 @@ def _commit_chunk(
     marker = _marker(p, k)
     _write_chunk_data(p, start, sigma, coeffs, meas)
     for name in _ARRAYS:  # the chunk's shard files (or chunk file, for sigma) and their dirs
-        _fsync_tree(p / name / "c" / str(k))
-        _fsync_path(p / name / "c")
-        _fsync_path(p / name)
+        fsync_tree(p / name / "c" / str(k))
+        fsync_path(p / name / "c")
+        fsync_path(p / name)
     # The marker: zarr chunk k of `chunks_done` (bytes codec, little-endian int64, 8 bytes).
-    marker.parent.mkdir(parents=True, exist_ok=True)
-    tmp = marker.with_name(f".{marker.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with tmp.open("wb") as f:
-            f.write(int(token).to_bytes(8, "little"))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, marker)
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_path(marker.parent)
-    _fsync_path(marker.parent.parent)
+    atomic_write_bytes(marker, int(token).to_bytes(8, "little"))
+    fsync_path(marker.parent)
+    fsync_path(marker.parent.parent)
 
 
 # -- generation driver --------------------------------------------------------------------------

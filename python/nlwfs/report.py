@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from ._io import atomic_write_bytes, atomic_write_json
 from .reproduce import (
     CNN,
     CNN_MVM,
@@ -43,8 +44,6 @@ from .reproduce import (
     Plan,
     _fmt_s,
     _read_json,
-    atomic_write_bytes,
-    atomic_write_json,
     beta_label,
     beta_tag,
     cnn_backend,

@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ._io import atomic_write_json, atomic_write_with, json_default
 from .config import Config
 
 __all__ = [
@@ -466,53 +467,8 @@ def photons_tag(p: float) -> str:
 # Small helpers
 # =============================================================================================
 def _hash(obj: Any) -> str:
-    blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_json_default)
+    blob = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=json_default)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file, fsync and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    text = json.dumps(obj, indent=1, sort_keys=False, default=_json_default, allow_nan=True)
-    atomic_write_bytes(path, (text + "\n").encode())
 
 
 def _read_json(path: Path) -> Any:
@@ -523,15 +479,7 @@ def _read_json(path: Path) -> Any:
 
 
 def _save_npz_atomic(path: Path, **arrays: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}.npz")
-    try:
-        np.savez(tmp, **arrays)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write_with(path, lambda tmp: np.savez(tmp, **arrays), suffix=".npz")
 
 
 def _loadavg() -> float | None:
@@ -757,7 +705,7 @@ def loop_task(task: dict[str, Any]) -> dict[str, Any]:
         strehl=res.strehl.astype(np.float32),
         residual_rms=res.residual_rms.astype(np.float32),
         clipped=res.clipped,
-        meta=np.array(json.dumps(meta, default=_json_default)),
+        meta=np.array(json.dumps(meta, default=json_default)),
     )
     return meta
 
@@ -986,10 +934,7 @@ def stage_mvm(ctx: Context) -> dict[str, Any]:
                 sim, photons="config" if ph is None else ph, seed=p.mvm_seed, n_val=p.mvm_n_val
             )
             dt = time.perf_counter() - t0
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-            mvm.save(tmp)
-            os.replace(tmp, path)
+            atomic_write_with(path, mvm.save)
             sw = mvm.sweep
             rec = {
                 "beta": beta_label(b),
@@ -1219,10 +1164,7 @@ def _use_shipped(
         shipped.check_entry(entry, p.config(b).hash(), mvm, what="run")
         src = Path(str(p.models)) / entry["file"]
         dst = _model_path(ctx, b, m)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
+        atomic_write_with(dst, lambda tmp, src=src: shutil.copyfile(src, tmp))
         hist_name = entry.get("history")
         hist: dict[str, Any] = {}
         if hist_name:

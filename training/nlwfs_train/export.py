@@ -50,6 +50,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from nlwfs._io import replace_synced
 
 from .data import TrainingData
 from .model import FoldedCNN, ReconstructorCNN, architecture, fold_batchnorm
@@ -74,12 +75,9 @@ def _noop(msg: str) -> None:
 
 def _replace_atomic(tmp: Path, path: Path) -> None:
     """fsync ``tmp``, give it the usual file mode (safetensors creates 0600), rename it."""
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
     umask = os.umask(0o022)
     os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    os.replace(tmp, path)
+    replace_synced(tmp, path, mode=0o666 & ~umask)
 
 
 def calibration_indices(val_indices: np.ndarray, samples: int) -> np.ndarray:

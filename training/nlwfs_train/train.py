@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from nlwfs._io import atomic_write_with
 from tqdm.auto import tqdm
 
 from .data import (
@@ -209,17 +210,8 @@ class TrainResult:
 # -- checkpoints -------------------------------------------------------------------------------
 def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     """``write(tmp)`` then fsync and ``os.replace(tmp, path)``: a reader sees the old file or the
-    new one, never a partial one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    new one, never a partial one (``nlwfs._io``)."""
+    atomic_write_with(path, write)
 
 
 def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
