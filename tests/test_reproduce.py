@@ -317,13 +317,13 @@ def test_interrupted_grid_resumes_finished_tasks(chain: tuple[Path, R.RunResult,
 
 @needs_training
 def test_cnn_backends_agree(chain: tuple[Path, R.RunResult, float]) -> None:
-    """The numpy stand-in and nlwfs.Reconstructor compute the same network."""
+    """The numpy oracle (tests/numpy_cnn.py) and nlwfs.Reconstructor compute the same network."""
+    from numpy_cnn import NumpyCNN
+
     out, _res, _ = chain
-    if not hasattr(nlwfs, "Reconstructor"):
-        pytest.skip("nlwfs.Reconstructor not built")
     mvm = str(out / "mvm" / "b1-3.safetensors")
     model = str(out / "models" / "b1-3_cnn_mvm.safetensors")
-    a = R.NumpyCNN(model, mvm=mvm)
+    a = NumpyCNN(model, mvm=mvm)
     b = nlwfs.Reconstructor.load(model, mvm=mvm)
     cfg = nlwfs.Mvm.load(mvm).config
     sim = nlwfs.Simulator(cfg)
