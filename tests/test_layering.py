@@ -78,3 +78,71 @@ def test_the_check_sees_a_violation(tmp_path, monkeypatch):
     monkeypatch.setattr(__import__(__name__), "CORE", fake)
     refs = _references()
     assert refs["frame"] == {"closed_loop"} and _layer("closed_loop") > _layer("frame")
+
+
+# -- the Python package ------------------------------------------------------------------------
+PKG = Path(__file__).resolve().parents[1] / "python" / "nlwfs"
+
+#: Bottom to top, as the core: a module may import its own layer's and lower layers' modules
+#: only (imports inside functions included). `from . import __version__` (the package root) is
+#: allowed everywhere.
+PY_LAYERS: list[set[str]] = [
+    {"_native", "_io", "_args", "_memory"},  # the extension; writes; argument and memory checks
+    {"config", "cpu"},  # configs and presets; CPU features, the machine's stamp
+    {"simulator"},
+    {"mvm"},
+    {"reconstructor"},
+    {"closed_loop"},
+    {"dataset"},  # training sets, also from recorded closed loops
+    {"fitting"},
+    {"shipped"},
+    {"reproduce", "report"},  # the paper pipeline and its report (they call each other)
+    {"cli", "__main__"},
+]
+
+
+def _py_layer(mod: str) -> int:
+    for i, layer in enumerate(PY_LAYERS):
+        if mod in layer:
+            return i
+    raise AssertionError(f"python module nlwfs.{mod} has no layer in tests/test_layering.py")
+
+
+def _py_imports(text: str) -> set[str]:
+    """The nlwfs modules a source imports: `from .X import`, `from . import X, Y`,
+    `from nlwfs.X import`, `import nlwfs.X`, `from nlwfs import X` (comments skipped)."""
+    code = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
+    mods = set(re.findall(r"^\s*from\s+(?:\.|nlwfs\.)([a-z_]+)\s+import", code, re.M))
+    mods |= set(re.findall(r"^\s*import\s+nlwfs\.([a-z_]+)", code, re.M))
+    lists = re.findall(r"^\s*from\s+(?:\.|nlwfs)\s+import\s+\(([^)]*)\)", code, re.M)
+    lists += re.findall(
+        r"^\s*from\s+(?:\.|nlwfs)\s+import\s+([a-zA-Z_][a-zA-Z_0-9, ]*)$", code, re.M
+    )
+    for names in lists:
+        mods |= {n.strip().split(" as ")[0] for n in names.split(",") if n.strip()}
+    return {m for m in mods if (PKG / f"{m}.py").exists() or m == "_native"}
+
+
+def _py_modules() -> dict[str, set[str]]:
+    return {
+        f.stem: _py_imports(f.read_text()) - {f.stem}
+        for f in sorted(PKG.glob("*.py"))
+        if f.stem != "__init__"
+    }
+
+
+@pytest.mark.parametrize("mod", sorted(_py_modules()))
+def test_no_python_module_imports_a_higher_layer(mod):
+    own = _py_layer(mod)
+    bad = sorted(d for d in _py_modules()[mod] if _py_layer(d) > own)
+    assert not bad, f"nlwfs.{mod} (layer {own}) imports {bad} from a higher layer"
+
+
+def test_the_python_check_sees_a_violation():
+    src = (
+        "from . import _native\n\nclass A:\n    pass\n"
+        "def f():\n    from .report import machine_info\n    from . import dataset, shipped\n"
+        "    from . import (\n        fitting,\n        mvm as m,\n    )\n"
+    )
+    assert _py_imports(src) == {"_native", "report", "dataset", "shipped", "fitting", "mvm"}
+    assert _py_layer("report") > _py_layer("shipped")

@@ -8,8 +8,11 @@ environment variable ``NLWFS_ISA`` (set it before ``import nlwfs``; an unknown v
 
 from __future__ import annotations
 
+import os
 import platform
+import sys
 from pathlib import Path
+from typing import Any
 
 from . import _native
 
@@ -64,3 +67,38 @@ def cpu_summary() -> str:
     d = cpu_features()
     req = f", NLWFS_ISA={d['requested']}" if d["requested"] else ""
     return f"{d['cpu']}; kernel tier {d['tier']} (CPU best {d['best']}{req})"
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, cores, memory, OS, Python and nlwfs versions of this machine (the report's and
+    the model manifests' stamp)."""
+    from . import __version__
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                mem = round(int(line.split()[1]) / 2**20, 1)
+    except OSError:
+        pass
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover
+        cores = os.cpu_count()
+    return {
+        "cpu": cpu,
+        "cores": cores,
+        "memory_gib": mem,
+        "os": platform.platform(),
+        "python": sys.version.split()[0],
+        "nlwfs": __version__,
+        "cnn_backend": "rust",  # nlwfs.Reconstructor (nlwfs.reproduce.cnn_backend)
+    }

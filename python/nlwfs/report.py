@@ -25,9 +25,6 @@ import csv
 import io
 import json
 import math
-import os
-import platform
-import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ._io import atomic_write_bytes, atomic_write_json
+from .cpu import machine_info
 from .reproduce import (
     CNN,
     CNN_MVM,
@@ -46,7 +44,6 @@ from .reproduce import (
     _read_json,
     beta_label,
     beta_tag,
-    cnn_backend,
 )
 
 __all__ = ["check_findings", "write_report"]
@@ -493,40 +490,6 @@ def _outer_scale_section(
             f"{d} |"
         )
     add("")
-
-
-def machine_info() -> dict[str, Any]:
-    """CPU model, cores, memory, OS, Python and nlwfs versions of this machine."""
-    from . import __version__
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = None
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal"):
-                mem = round(int(line.split()[1]) / 2**20, 1)
-    except OSError:
-        pass
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover
-        cores = os.cpu_count()
-    return {
-        "cpu": cpu,
-        "cores": cores,
-        "memory_gib": mem,
-        "os": platform.platform(),
-        "python": sys.version.split()[0],
-        "nlwfs": __version__,
-        "cnn_backend": cnn_backend(),
-    }
 
 
 # -- report -----------------------------------------------------------------------------------

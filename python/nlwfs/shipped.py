@@ -114,7 +114,7 @@ def pack(
     manifest."""
     from . import __version__
     from .config import Config
-    from .report import machine_info
+    from .cpu import machine_info
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
