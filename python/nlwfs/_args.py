@@ -10,10 +10,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["U64_MAX", "integer"]
+__all__ = ["MAX_PHOTONS", "U64_MAX", "integer", "photons"]
 
 #: Seeds and noise-stream indices are unsigned 64-bit in the core.
 U64_MAX = 2**64 - 1
+#: Photons per frame at most, as in Config: 3.4e38 gave all-zero frames (issue #27, item 10).
+MAX_PHOTONS = 1e18
 
 
 def integer(name: str, value: Any, lo: int = 0, hi: int = U64_MAX) -> int:
@@ -24,3 +26,22 @@ def integer(name: str, value: Any, lo: int = 0, hi: int = U64_MAX) -> int:
     if not lo <= v <= hi:
         raise ValueError(f"`{name}` must be in [{lo}, {hi}], got {v}")
     return v
+
+
+def photons(value: Any, config: Any = None) -> float | None:
+    """A per-call photon count: ``None`` (noiseless) or a number in ``(0, 1e18]``; with a
+    ``config``, ``"config"`` means ``config.photons``. Anything else is a ``ValueError``."""
+    ph = (
+        config.photons
+        if (config is not None and isinstance(value, str) and value == "config")
+        else value
+    )
+    if ph is None:
+        return None
+    try:
+        p = float(ph)
+    except (TypeError, ValueError):
+        p = float("nan")
+    if not np.isfinite(p) or p <= 0 or p > MAX_PHOTONS:
+        raise ValueError(f"`photons` must be a number in (0, 1e18] or None, got {value!r}")
+    return p

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from . import _native
 from ._args import integer
+from ._args import photons as photons_arg
 from ._memory import require
 from .config import Config
 
@@ -108,17 +109,6 @@ def _wrap_callable(fn: Callable[[NDArray[np.float32]], Any]) -> Callable[..., An
     return call
 
 
-def _photons(config: Config, photons: float | None | str) -> float | None:
-    """The per-call photon count: ``"config"`` -> ``config.photons``; None is noiseless."""
-    ph = config.photons if photons == "config" else photons
-    if ph is None:
-        return None
-    ph = float(ph)
-    if not np.isfinite(ph) or ph <= 0 or ph > 1e18:
-        raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
-    return ph
-
-
 def _label(reconstructor: Any, kind: str) -> str:
     name = getattr(reconstructor, "name", None)
     return str(name or (reconstructor if isinstance(reconstructor, str) else kind))
@@ -174,7 +164,7 @@ def closed_loop(
         raise ValueError(f"`config` must be an nlwfs.Config, got {type(config).__name__}")
     runs = integer("runs", runs, 1, 1_000_000)
     seed = integer("seed", seed)
-    ph = _photons(config, photons)
+    ph = photons_arg(photons, config)
     # Strehl and RMS traces (float64) in the core, their NumPy copies and the concatenation.
     require(runs * config.iterations * 8 * 2 * 3, f"closed_loop of {runs} x {config.iterations}")
     kind, obj = _native_reconstructor(reconstructor, config)
@@ -282,7 +272,7 @@ def record_closed_loop(
     regularisation = float(regularisation)
     if not 1e-12 <= regularisation <= 1.0:
         raise ValueError(f"`regularisation` must be in [1e-12, 1], got {regularisation!r}")
-    ph = _photons(config, photons)
+    ph = photons_arg(photons, config)
     kind, obj = _native_reconstructor(reconstructor, config)
     if kind == "python":
         raise ValueError(

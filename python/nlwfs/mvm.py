@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _native
 from ._args import integer
+from ._args import photons as photons_arg
 from ._memory import require
 from .config import Config
 from .simulator import Simulator
@@ -64,9 +65,7 @@ class Mvm:
         if not isinstance(simulator, Simulator):
             raise ValueError(f"`simulator` must be an nlwfs.Simulator, got {type(simulator)}")
         cfg = simulator.config
-        ph = cfg.photons if photons == "config" else photons
-        if ph is not None and not (np.isfinite(float(ph)) and 0 < float(ph) <= 1e18):
-            raise ValueError(f"`photons` must be in (0, 1e18] or None, got {photons!r}")
+        ph = photons_arg(photons, cfg)
         seed = integer("seed", seed)
         # n_val validation shapes of n_meas floats each: 1e6 is ~26 GB at paper size (2**62
         # overflowed a capacity in faer, issue #27 item 8).

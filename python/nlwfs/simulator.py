@@ -9,6 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _native
 from ._args import U64_MAX, integer
+from ._args import photons as photons_arg
 from ._memory import require
 from .config import Config
 
@@ -42,16 +43,6 @@ def _seed(seed: int | None) -> int:
     if seed is None:
         return secrets.randbits(63)
     return integer("seed", seed)
-
-
-def _photons(photons: float | None) -> float | None:
-    if photons is None:
-        return None
-    p = float(photons)
-    # At most 1e18 per frame, as in Config: 3.4e38 gave all-zero frames (issue #27, item 10).
-    if not np.isfinite(p) or p <= 0 or p > 1e18:
-        raise ValueError(f"`photons` must be a number in (0, 1e18] or None, got {photons!r}")
-    return p
 
 
 class Simulator:
@@ -113,14 +104,14 @@ class Simulator:
             p: NDArray[np.float32] | NDArray[np.float64] = np.ascontiguousarray(a)
         else:
             p = _as_f32(a, "phase", self._phase_shape, check_finite=False)
-        return self._sim.measure_phase(p, _photons(photons), _seed(seed))
+        return self._sim.measure_phase(p, photons_arg(photons), _seed(seed))
 
     def measure(
         self, coeffs: ArrayLike, photons: float | None = None, seed: int | None = None
     ) -> NDArray[np.float32]:
         """``measure_phase(dm_phase(coeffs))``, without the float64 round trip."""
         c = _as_f32(coeffs, "coeffs", (self.num_actuators,))
-        return self._sim.measure(c, _photons(photons), _seed(seed))
+        return self._sim.measure(c, photons_arg(photons), _seed(seed))
 
     def measure_batch(
         self,
@@ -150,7 +141,7 @@ class Simulator:
         if extra_phase is not None:
             n = self.config.pupil_pixels
             e = _as_f32(extra_phase, "extra_phase", (a.shape[0], n, n))
-        return self._sim.measure_batch(c, _photons(photons), _seed(seed), first_index, e)
+        return self._sim.measure_batch(c, photons_arg(photons), _seed(seed), first_index, e)
 
     def to_vector(self, maps: ArrayLike) -> NDArray[np.float32]:
         """Measurement vectors ``(..., num_measurements)`` (valid pixels, x then y) from maps

@@ -868,6 +868,8 @@ mod int8;
 #[cfg(target_arch = "x86_64")]
 mod int8_amx;
 #[cfg(target_arch = "x86_64")]
+mod int8_tiles;
+#[cfg(target_arch = "x86_64")]
 mod int8_wino;
 #[cfg(target_arch = "x86_64")]
 mod int8_wino_s2;

@@ -22,67 +22,92 @@
 //!   `(576 y mod 2^32) >> 6` is `9 y mod 2^26` in its low 26 bits, times `9^-1 mod 2^32`
 //!   (`0x38E38E39`) it is `y mod 2^26`, and sign extension from bit 25 gives `y`.
 //!
-//! Layouts: `U` is `[36 pos][16 channel pairs][32 cout][2]` int16 (`pos = 6 xi + nu`, `xi`
-//! along the kernel rows), so that one `vpmaddwd` of a broadcast channel pair of `V` with 8
-//! output channels x 2 input channels of `U` adds 16 products into 8 int32 lanes.
+//! The driver, the transforms' loops, the multiply stage and the requantisation are shared with
+//! the stride-2 tiles (`int8_tiles.rs`); this file holds the matrices ([`F43`]).
 
 use std::arch::x86_64::*;
-use std::mem::MaybeUninit;
 
 use super::int8::QConv;
-use super::int8_x86::{conv_avx2_region, store_requant, Region};
+use super::int8_tiles::{conv_rows, transformed_weights, weights_len, Tiles};
+use super::int8_x86::Region;
 use super::CHANNELS;
 
-/// `G'` (module docs).
-const G: [[i32; 3]; 6] = [
-    [1, 0, 0],
-    [-1, -1, -1],
-    [-1, 1, -1],
-    [1, 2, 4],
-    [1, -2, 4],
-    [0, 0, 1],
-];
 /// Output pixels per tile side.
 const TILE: usize = 4;
-/// Positions of the 6x6 transformed tile.
-const POS: usize = 36;
-/// Output pixels per tile.
-const PIXELS: usize = TILE * TILE;
-/// Input channel pairs.
-const PAIRS: usize = CHANNELS / 2;
-/// Tiles per register block of the multiply stage (8 accumulators and 4 weight vectors).
-const T: usize = 2;
-/// Tiles per block: each position's weights (2 KiB) are loaded once per block from L1, and
-/// the block's transformed inputs (18 KiB) stay in L1 too.
-const BLOCK: usize = 8;
 /// `9^-1 mod 2^32`.
 const INV9: i32 = 0x38E3_8E39;
 
-/// The transformed weights `U = G' g G'^T` of a 32 -> 32 channel 3x3 convolution whose int8
-/// weights are `q[o][(ky * 3 + kx) * 32 + c]`, in the layout of the module docs.
-pub(super) fn winograd_weights(q: &[Vec<i8>]) -> Vec<i16> {
-    assert_eq!(q.len(), CHANNELS);
-    let mut u = vec![0i16; POS * PAIRS * CHANNELS * 2];
-    for (o, qo) in q.iter().enumerate() {
-        assert_eq!(qo.len(), 9 * CHANNELS);
-        for c in 0..CHANNELS {
-            let g = |ky: usize, kx: usize| i32::from(qo[(ky * 3 + kx) * CHANNELS + c]);
-            for xi in 0..6 {
-                for nu in 0..6 {
-                    let mut s = 0i32;
-                    for ky in 0..3 {
-                        for kx in 0..3 {
-                            s += G[xi][ky] * G[nu][kx] * g(ky, kx);
-                        }
-                    }
-                    let pos = 6 * xi + nu;
-                    // |s| <= 49 * 127 (module docs).
-                    u[((pos * PAIRS + c / 2) * CHANNELS + o) * 2 + c % 2] = s as i16;
-                }
-            }
-        }
+/// Winograd F(4x4, 3x3) with the integer `G'`, `B^T` and `A''^T` of the module docs.
+pub(super) struct F43;
+
+impl Tiles<6, TILE> for F43 {
+    const STRIDE: usize = 1;
+    const G: [[i32; 3]; 6] = [
+        [1, 0, 0],
+        [-1, -1, -1],
+        [-1, 1, -1],
+        [1, 2, 4],
+        [1, -2, 4],
+        [0, 0, 1],
+    ];
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn bt(d: [__m256i; 6]) -> [__m256i; 6] {
+        let sl2 = |x| _mm256_slli_epi16::<2>(x);
+        let sl1 = |x| _mm256_slli_epi16::<1>(x);
+        let (d0, d1, d2, d3, d4, d5) = (d[0], d[1], d[2], d[3], d[4], d[5]);
+        let e = _mm256_sub_epi16(d4, d2);
+        let f = sl1(_mm256_sub_epi16(d3, d1));
+        [
+            _mm256_add_epi16(sl2(_mm256_sub_epi16(d0, d2)), e),
+            _mm256_sub_epi16(_mm256_add_epi16(d3, d4), sl2(_mm256_add_epi16(d1, d2))),
+            _mm256_add_epi16(_mm256_sub_epi16(d4, d3), sl2(_mm256_sub_epi16(d1, d2))),
+            _mm256_add_epi16(e, f),
+            _mm256_sub_epi16(e, f),
+            _mm256_add_epi16(sl2(_mm256_sub_epi16(d1, d3)), _mm256_sub_epi16(d5, d3)),
+        ]
     }
-    u
+
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn at(m: [__m256i; 6]) -> [__m256i; TILE] {
+        let sl = |x, k: i32| match k {
+            1 => _mm256_slli_epi32::<1>(x),
+            2 => _mm256_slli_epi32::<2>(x),
+            3 => _mm256_slli_epi32::<3>(x),
+            _ => _mm256_slli_epi32::<4>(x),
+        };
+        let p = _mm256_add_epi32(m[1], m[2]);
+        let q = _mm256_sub_epi32(m[1], m[2]);
+        let r = _mm256_add_epi32(m[3], m[4]);
+        let s = _mm256_sub_epi32(m[3], m[4]);
+        let six = _mm256_add_epi32(sl(m[0], 2), sl(m[0], 1));
+        let q4 = sl(q, 2);
+        [
+            _mm256_add_epi32(_mm256_add_epi32(six, sl(p, 2)), r),
+            _mm256_add_epi32(q4, sl(s, 1)),
+            sl(_mm256_add_epi32(p, r), 2),
+            _mm256_add_epi32(
+                _mm256_add_epi32(q4, sl(s, 3)),
+                _mm256_add_epi32(sl(m[5], 4), sl(m[5], 3)),
+            ),
+        ]
+    }
+
+    /// `w = 576 y mod 2^32 -> y` (module docs).
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    unsafe fn finish(w: __m256i) -> __m256i {
+        let u = _mm256_mullo_epi32(_mm256_srai_epi32::<6>(w), _mm256_set1_epi32(INV9));
+        _mm256_srai_epi32::<6>(_mm256_slli_epi32::<6>(u))
+    }
+}
+
+/// The transformed weights `U = G' g G'^T` of a 32 -> 32 channel 3x3 convolution whose int8
+/// weights are `q[o][(ky * 3 + kx) * 32 + c]` (`|U| <= 49 * 127`, module docs).
+pub(super) fn winograd_weights(q: &[Vec<i8>]) -> Vec<i16> {
+    transformed_weights(&F43::G, q)
 }
 
 /// Stride-1 3x3 convolution + requantisation of the output rows `rows`, as
@@ -117,11 +142,7 @@ pub(super) unsafe fn conv_wino_avx2_rows(
         ((ho + 1) * (ho + 2) + ho + 1) * CHANNELS <= out.1,
         "int8 conv output buffer too small"
     );
-    assert_eq!(
-        q.wino.len(),
-        POS * PAIRS * CHANNELS * 2,
-        "winograd weights missing"
-    );
+    assert_eq!(q.wino.len(), weights_len(6), "winograd weights missing");
     assert!(
         q.w16.len() >= 3 * 24 * CHANNELS * 4,
         "int8 conv i16 weights missing"
@@ -132,366 +153,22 @@ pub(super) unsafe fn conv_wino_avx2_rows(
         stride: 1,
         ho,
     };
-    let (mut y, end) = (rows.start, rows.end);
-    let head = (y.next_multiple_of(TILE)).min(end);
-    if y < head {
-        // SAFETY: bounds checked above; the rows are ours.
-        unsafe { conv_avx2_region::<24>(inp, &g, q, out, y..head, 0..ho) };
-        y = head;
-    }
-    let tiles = ho / TILE;
-    while y + TILE <= end {
-        let mut tx = 0;
-        while tx < tiles {
-            let nt = (tiles - tx).min(BLOCK);
-            // SAFETY: the tiles' input patches (rows y..y + 6, columns 4 tx .. 4 (tx + nt) + 2,
-            // padded coordinates) and output pixels lie within the bounds checked above.
-            unsafe {
-                let (i, o) = (inp, out.0);
-                match nt {
-                    8 => tile_block::<8>(i, row_bytes, q, o, ho, y, tx),
-                    7 => tile_block::<7>(i, row_bytes, q, o, ho, y, tx),
-                    6 => tile_block::<6>(i, row_bytes, q, o, ho, y, tx),
-                    5 => tile_block::<5>(i, row_bytes, q, o, ho, y, tx),
-                    4 => tile_block::<4>(i, row_bytes, q, o, ho, y, tx),
-                    3 => tile_block::<3>(i, row_bytes, q, o, ho, y, tx),
-                    2 => tile_block::<2>(i, row_bytes, q, o, ho, y, tx),
-                    _ => tile_block::<1>(i, row_bytes, q, o, ho, y, tx),
-                }
-            }
-            tx += nt;
-        }
-        if !ho.is_multiple_of(TILE) {
-            // SAFETY: as above; the last columns of our rows.
-            unsafe { conv_avx2_region::<24>(inp, &g, q, out, y..y + TILE, TILE * tiles..ho) };
-        }
-        y += TILE;
-    }
-    if y < end {
-        // SAFETY: as above.
-        unsafe { conv_avx2_region::<24>(inp, &g, q, out, y..end, 0..ho) };
-    }
-}
-
-/// `B^T d` of six int16 vectors (module docs).
-#[target_feature(enable = "avx2")]
-#[inline]
-fn bt6(d: [__m256i; 6]) -> [__m256i; 6] {
-    let sl2 = |x| _mm256_slli_epi16::<2>(x);
-    let sl1 = |x| _mm256_slli_epi16::<1>(x);
-    let (d0, d1, d2, d3, d4, d5) = (d[0], d[1], d[2], d[3], d[4], d[5]);
-    let e = _mm256_sub_epi16(d4, d2);
-    let f = sl1(_mm256_sub_epi16(d3, d1));
-    [
-        _mm256_add_epi16(sl2(_mm256_sub_epi16(d0, d2)), e),
-        _mm256_sub_epi16(_mm256_add_epi16(d3, d4), sl2(_mm256_add_epi16(d1, d2))),
-        _mm256_add_epi16(_mm256_sub_epi16(d4, d3), sl2(_mm256_sub_epi16(d1, d2))),
-        _mm256_add_epi16(e, f),
-        _mm256_sub_epi16(e, f),
-        _mm256_add_epi16(sl2(_mm256_sub_epi16(d1, d3)), _mm256_sub_epi16(d5, d3)),
-    ]
-}
-
-/// `A''^T m` of six int32 vectors (module docs), wrapping.
-#[target_feature(enable = "avx2")]
-#[inline]
-fn at6(m: [__m256i; 6]) -> [__m256i; 4] {
-    let sl = |x, k: i32| match k {
-        1 => _mm256_slli_epi32::<1>(x),
-        2 => _mm256_slli_epi32::<2>(x),
-        3 => _mm256_slli_epi32::<3>(x),
-        _ => _mm256_slli_epi32::<4>(x),
-    };
-    let p = _mm256_add_epi32(m[1], m[2]);
-    let q = _mm256_sub_epi32(m[1], m[2]);
-    let r = _mm256_add_epi32(m[3], m[4]);
-    let s = _mm256_sub_epi32(m[3], m[4]);
-    let six = _mm256_add_epi32(sl(m[0], 2), sl(m[0], 1));
-    let q4 = sl(q, 2);
-    [
-        _mm256_add_epi32(_mm256_add_epi32(six, sl(p, 2)), r),
-        _mm256_add_epi32(q4, sl(s, 1)),
-        sl(_mm256_add_epi32(p, r), 2),
-        _mm256_add_epi32(
-            _mm256_add_epi32(q4, sl(s, 3)),
-            _mm256_add_epi32(sl(m[5], 4), sl(m[5], 3)),
-        ),
-    ]
-}
-
-/// `V = B^T d B` of the 6x6 patch whose top-left input pixel starts at `p` (padded
-/// channels-last bytes, `row_bytes` apart), into `v[pos][c]` (`36 x 32` int16).
-///
-/// # Safety
-/// AVX2; the patch (6 pixels of 32 bytes in each of 6 rows) is readable and `v` points to
-/// `36 * 32` writable int16.
-#[target_feature(enable = "avx2")]
-#[inline]
-unsafe fn input_transform(p: *const u8, row_bytes: usize, v: *mut i16) {
-    for half in 0..2 {
-        // t[r][nu]: the row transform of input row r, 16 channels as int16.
-        let mut t = [[_mm256_setzero_si256(); 6]; 6];
-        for (r, tr) in t.iter_mut().enumerate() {
-            // SAFETY: caller (the patch is readable).
-            let d = |j: usize| unsafe {
-                _mm256_cvtepu8_epi16(_mm_loadu_si128(
-                    p.add(r * row_bytes + j * CHANNELS + 16 * half) as *const _,
-                ))
-            };
-            *tr = bt6([d(0), d(1), d(2), d(3), d(4), d(5)]);
-        }
-        for nu in 0..6 {
-            let col = bt6([t[0][nu], t[1][nu], t[2][nu], t[3][nu], t[4][nu], t[5][nu]]);
-            for (xi, val) in col.into_iter().enumerate() {
-                // SAFETY: pos = 6 xi + nu < 36, channels 16 half .. + 16 of 32 (caller).
-                unsafe {
-                    _mm256_storeu_si256(v.add((6 * xi + nu) * CHANNELS + 16 * half) as *mut _, val)
-                };
-            }
-        }
-    }
-}
-
-/// One position of the multiply stage for `R` tiles: `m[t][o] = sum_c u[c][o] v[t][c]` (32
-/// output channels, wrapping int32), the tiles `P * 32` int16 (resp. int32) apart (`P`: the
-/// positions per tile). Each
-/// broadcast channel pair meets all 32 output channels (4 vectors): per `vpmaddwd` one
-/// `vpaddd` and 1 / 4 broadcast.
-///
-/// # Safety
-/// AVX2; `u` points to one position's `16 * 32 * 2` weights, `v` to `R` tiles' 32 int16 and
-/// `m` to `R` tiles' 32 writable int32 (tile stride `P * 32`).
-#[target_feature(enable = "avx2")]
-#[inline]
-pub(super) unsafe fn gemm_pos<const R: usize, const P: usize>(
-    u: *const i16,
-    v: *const i16,
-    m: *mut i32,
-) {
-    let mut acc = [[_mm256_setzero_si256(); 4]; R];
-    for k in 0..PAIRS {
-        // SAFETY: caller.
-        let w = unsafe {
-            let wp = u.add(k * CHANNELS * 2);
-            [0, 1, 2, 3].map(|j| _mm256_loadu_si256(wp.add(16 * j) as *const _))
-        };
-        for (t, at) in acc.iter_mut().enumerate() {
-            // SAFETY: pair k of tile t (caller).
-            let pair = unsafe { (v.add(t * P * CHANNELS + 2 * k) as *const i32).read_unaligned() };
-            let b = _mm256_set1_epi32(pair);
-            for (a, &wj) in at.iter_mut().zip(&w) {
-                *a = _mm256_add_epi32(*a, _mm256_madd_epi16(b, wj));
-            }
-        }
-    }
-    for (t, at) in acc.iter().enumerate() {
-        for (j, &a) in at.iter().enumerate() {
-            // SAFETY: caller.
-            unsafe { _mm256_storeu_si256(m.add(t * P * CHANNELS + 8 * j) as *mut _, a) };
-        }
-    }
-}
-
-/// `N` tiles of the tile row starting at output row `y` (a multiple of 4), tile columns
-/// `tx .. tx + N`: the int32 sums `bias + conv` of their output pixels (Winograd, exact),
-/// then the requantisation into the padded output.
-///
-/// # Safety
-/// AVX2; the patches and output pixels are in bounds (see `conv_wino_avx2_rows`), and no one
-/// else touches those output pixels.
-#[target_feature(enable = "avx2")]
-unsafe fn tile_block<const N: usize>(
-    inp: &[u8],
-    row_bytes: usize,
-    q: &QConv,
-    out: *mut u8,
-    ho: usize,
-    y: usize,
-    tx: usize,
-) {
-    // SAFETY: caller.
-    let sums = unsafe { tile_sums::<N>(inp, row_bytes, q, y, tx) };
-    let out_wp = ho + 2;
-    for (t, st) in sums.iter().enumerate() {
-        let x0 = TILE * (tx + t);
-        for (idx, acc) in st.iter().enumerate() {
-            let (i, j) = (idx / TILE, idx % TILE);
-            let o = ((y + i + 1) * out_wp + x0 + j + 1) * CHANNELS;
-            // SAFETY: 8 c + 8 <= 32 entries of acc; output pixel (y + i, x0 + j) is in bounds
-            // and ours (caller).
-            unsafe {
-                let a =
-                    [0, 1, 2, 3].map(|c| _mm256_loadu_si256(acc.as_ptr().add(8 * c) as *const _));
-                store_requant(out.add(o), a, &q.mult);
-            }
-        }
-    }
-}
-
-/// The int32 sums `bias[o] + sum_{ky, kx, c} w[o][ky][kx][c] in[y + i + ky][x + j + kx][c]`
-/// (padded coordinates, `x = 4 (tx + t)`) of the 4x4 output pixels `(i, j)` (index `4 i + j`)
-/// of `N` tiles: input transform, 36 channel-pair GEMMs on `vpmaddwd`, output transform and
-/// the exact recovery of the module docs.
-///
-/// # Safety
-/// AVX2; the 6x6 input patches of the tiles are in bounds and `q.wino` is filled.
-#[target_feature(enable = "avx2")]
-pub(super) unsafe fn tile_sums<const N: usize>(
-    inp: &[u8],
-    row_bytes: usize,
-    q: &QConv,
-    y: usize,
-    tx: usize,
-) -> [[[i32; CHANNELS]; PIXELS]; N] {
-    // Every entry of v, m and sums is written before it is read (zeroing them cost 8 % of
-    // the network's time as memset).
-    let mut v = MaybeUninit::<[[[i16; CHANNELS]; POS]; N]>::uninit();
-    let vp = v.as_mut_ptr() as *mut i16;
-    for t in 0..N {
-        // SAFETY: caller: the patch of tile tx + t is in bounds; tile t's 36 x 32 entries.
-        unsafe {
-            input_transform(
-                inp.as_ptr().add(y * row_bytes + TILE * (tx + t) * CHANNELS),
-                row_bytes,
-                vp.add(t * POS * CHANNELS),
-            )
-        };
-    }
-    // (v is read through `vp` only, after every entry was written just above.)
-    // m[t][pos][o]: the channel sums of the elementwise products (wrapping).
-    let mut m = MaybeUninit::<[[[i32; CHANNELS]; POS]; N]>::uninit();
-    let mptr = m.as_mut_ptr() as *mut i32;
-    let up = q.wino.as_ptr();
-    for pos in 0..POS {
-        // SAFETY: `q.wino` has POS * PAIRS * 32 * 2 entries (caller); tiles in bounds.
-        unsafe {
-            let up = up.add(pos * PAIRS * CHANNELS * 2);
-            let mut t = 0;
-            while t < N {
-                let (vt, mt) = (
-                    vp.add((t * POS + pos) * CHANNELS),
-                    mptr.add((t * POS + pos) * CHANNELS),
-                );
-                if N - t >= T {
-                    gemm_pos::<T, POS>(up, vt, mt);
-                } else {
-                    gemm_pos::<1, POS>(up, vt, mt);
-                }
-                t += T.min(N - t);
-            }
-        }
-    }
-    // SAFETY: every (t, pos, half) written in the loop above.
-    let m = unsafe { m.assume_init() };
-    let mut sums = MaybeUninit::<[[[i32; CHANNELS]; PIXELS]; N]>::uninit();
-    let sp = sums.as_mut_ptr() as *mut i32;
-    let inv9 = _mm256_set1_epi32(INV9);
-    for (t, mt) in m.iter().enumerate() {
-        for c8 in 0..4 {
-            // SAFETY: 8 c8 + 8 <= 32 entries of every m[t][pos].
-            let ld = |pos: usize| unsafe {
-                _mm256_loadu_si256(mt[pos].as_ptr().add(8 * c8) as *const _)
-            };
-            // Along nu (kernel columns) for each xi, then along xi.
-            let mut s = [[_mm256_setzero_si256(); TILE]; 6];
-            for (xi, sx) in s.iter_mut().enumerate() {
-                *sx = at6([0, 1, 2, 3, 4, 5].map(|nu| ld(6 * xi + nu)));
-            }
-            // SAFETY: bias has 32 entries.
-            let bias = unsafe { _mm256_loadu_si256(q.bias.as_ptr().add(8 * c8) as *const _) };
-            for j in 0..TILE {
-                let col = at6([s[0][j], s[1][j], s[2][j], s[3][j], s[4][j], s[5][j]]);
-                for (i, w) in col.into_iter().enumerate() {
-                    // w = 576 y mod 2^32 -> y (module docs).
-                    let u = _mm256_mullo_epi32(_mm256_srai_epi32::<6>(w), inv9);
-                    let yv = _mm256_srai_epi32::<6>(_mm256_slli_epi32::<6>(u));
-                    let a = _mm256_add_epi32(bias, yv);
-                    // SAFETY: pixel 4 i + j < 16, 8 c8 + 8 <= 32.
-                    unsafe {
-                        _mm256_storeu_si256(
-                            sp.add((t * TILE * TILE + TILE * i + j) * CHANNELS + 8 * c8) as *mut _,
-                            a,
-                        )
-                    };
-                }
-            }
-        }
-    }
-    // SAFETY: every (t, pixel, c8) written in the loop above.
-    unsafe { sums.assume_init() }
+    // SAFETY: bounds and weights checked above; the rows are ours (caller).
+    unsafe { conv_rows::<F43, 6, TILE>(inp, &g, q, out, rows) }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::super::int8::{conv_portable, pack_conv, QConv};
+    use super::super::int8::{conv_portable, QConv};
+    use super::super::int8_tiles::testing::{input, weights, zero_border};
+    use super::super::int8_tiles::{testing, tile_sums};
     use super::*;
     use crate::cpu::Tier;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    /// A 32 -> 32 layer from int8 weights `q[o][(ky * 3 + kx) * 32 + c]`, with every kernel
-    /// layout the AVX2 path uses.
     fn layer(q: &[Vec<i8>], bias: [i32; CHANNELS], mult: [f32; CHANNELS]) -> QConv {
-        let w = pack_conv(q, CHANNELS);
-        QConv {
-            w16: w.iter().map(|&v| i16::from(v)).collect(),
-            w,
-            wino: winograd_weights(q),
-            pairs: Vec::new(),
-            wt: Vec::new(),
-            bias,
-            mult,
-        }
-    }
-
-    /// Weight patterns: random in [-127, 127], all +127, all -127, random signs of 127.
-    fn weights(kind: usize, rng: &mut ChaCha8Rng) -> Vec<Vec<i8>> {
-        (0..CHANNELS)
-            .map(|_| {
-                (0..9 * CHANNELS)
-                    .map(|_| match kind {
-                        0 => rng.random_range(-127..=127),
-                        1 => 127,
-                        2 => -127,
-                        _ => {
-                            if rng.random::<bool>() {
-                                127
-                            } else {
-                                -127
-                            }
-                        }
-                    })
-                    .collect()
-            })
-            .collect()
-    }
-
-    /// Input patterns over a whole padded buffer: random bytes, all 255, random {0, 255}, and
-    /// the worst case for `B^T d B` (255 where `(row + col) % 2 == 0`, else 0).
-    fn input(kind: usize, len: usize, row_bytes: usize, rng: &mut ChaCha8Rng) -> Vec<u8> {
-        (0..len)
-            .map(|i| {
-                let (r, c) = (i / row_bytes, (i % row_bytes) / CHANNELS);
-                match kind {
-                    0 => rng.random(),
-                    1 => 255,
-                    2 => {
-                        if rng.random::<bool>() {
-                            255
-                        } else {
-                            0
-                        }
-                    }
-                    _ => {
-                        if (r + c) % 2 == 0 {
-                            255
-                        } else {
-                            0
-                        }
-                    }
-                }
-            })
-            .collect()
+        testing::layer(q, winograd_weights(q), bias, mult)
     }
 
     /// The Winograd tile sums are the exact direct int32 sums, at the extremes of every
@@ -515,8 +192,12 @@ mod tests {
             for ik in 0..4 {
                 let inp = input(ik, (ho + 2) * row_bytes, row_bytes, &mut rng);
                 for y in (0..ho).step_by(TILE) {
+                    let mut sums = vec![[[0i32; CHANNELS]; TILE * TILE]; 3];
                     // SAFETY: AVX2 (checked); 3 tiles of 6x6 patches within the buffer.
-                    let sums = unsafe { tile_sums::<3>(&inp, row_bytes, &l, y, 0) };
+                    unsafe {
+                        let sp = sums.as_mut_ptr() as *mut i32;
+                        tile_sums::<F43, 6, TILE>(&inp, row_bytes, &l, y, 0, 3, sp)
+                    };
                     for (t, st) in sums.iter().enumerate() {
                         for (idx, s) in st.iter().enumerate() {
                             let (yy, xx) = (y + idx / TILE, TILE * t + idx % TILE);
@@ -566,12 +247,7 @@ mod tests {
                 for ik in [0, 2, 3] {
                     // Interior only: the padding border is zero as in the network.
                     let mut inp = input(ik, len, row_bytes, &mut rng);
-                    for (i, v) in inp.iter_mut().enumerate() {
-                        let (r, c) = (i / row_bytes, (i % row_bytes) / CHANNELS);
-                        if r == 0 || c == 0 || r == ho + 1 || c == ho + 1 {
-                            *v = 0;
-                        }
-                    }
+                    zero_border(&mut inp, ho);
                     let mut want = vec![0u8; len];
                     conv_portable::<24>(&inp, row_bytes, CHANNELS, 1, &l, &mut want, ho);
                     assert!(want.iter().any(|&v| v != 0 && v != 255) || ik == 3);

@@ -234,16 +234,19 @@ pub(super) fn conv1_avx2(x0: &[u8], q: &QConv, out: &mut [u8], n: usize) {
         9 * CHANNELS * 2,
         "int8 conv1 pair weights missing"
     );
-    // The three input rows of one output row, widened to int16.
+    // A ring of the three input rows of one output row, widened to int16: input row `r` in
+    // slot `r % 3`, each row widened once.
     let mut rows = [0i16; 3 * (MAX_N + 2) * IN_CHANNELS];
     let wp = q.pairs.as_ptr();
     for y in 0..n {
-        for r in 0..3 {
-            let src = &x0[(y + r) * row..(y + r + 1) * row];
-            for (d, &s) in rows[r * row..(r + 1) * row].iter_mut().zip(src) {
+        for r in if y == 0 { 0..3 } else { y + 2..y + 3 } {
+            let src = &x0[r * row..(r + 1) * row];
+            let slot = r % 3 * row;
+            for (d, &s) in rows[slot..slot + row].iter_mut().zip(src) {
                 *d = i16::from(s);
             }
         }
+        let slots = [y % 3 * row, (y + 1) % 3 * row, (y + 2) % 3 * row];
         let block = |x: usize, px: usize, out: &mut [u8]| {
             let mut acc = [[_mm256_setzero_si256(); 4]; 2];
             for ky in 0..3 {
@@ -255,7 +258,7 @@ pub(super) fn conv1_avx2(x0: &[u8], q: &QConv, out: &mut [u8], n: usize) {
                     };
                     for (p, ap) in acc.iter_mut().enumerate().take(px) {
                         // Input pixel (y + ky, x + p + kx): its two channels, one int32.
-                        let i = ky * row + (x + p + kx) * IN_CHANNELS;
+                        let i = slots[ky] + (x + p + kx) * IN_CHANNELS;
                         // SAFETY: x + p + kx <= n + 1 < np, so i + 2 <= 3 row.
                         let pair = unsafe { (rows.as_ptr().add(i) as *const i32).read_unaligned() };
                         let b = _mm256_set1_epi32(pair);
