@@ -378,7 +378,7 @@ def run_rounds(
             k = min(block, calls - r * block)
             for c in order:
                 # Let the thread pools of the previous contender go idle first: OpenBLAS and
-                # OpenMP workers spin for a while after a call (OpenBLAS ~0.1 s), and on a
+                # OpenMP workers spin for a while after a call, and on a
                 # 2-core machine they take the core of the next contender's second thread.
                 time.sleep(settle_s)
                 c.setup()
